@@ -1,0 +1,1 @@
+"""Shared code every DUCF tier imports: config, wire messages, keys, policy, Zenoh helpers."""

@@ -1,0 +1,109 @@
+"""msgpack encoding of DUCF messages, and the only way received bytes become objects.
+
+Decoding never unpickles and never trusts a payload: it checks size, msgpack well-formedness, that
+the top level is a map, the ``kind`` and ``schema_version``, then validates strictly with pydantic
+(weights: dtype, data length, finiteness, checksum). Every refusal is a :class:`CodecError` with one
+line saying why, so a daemon can count, log once per kind and drop.
+
+Experience size (measured, full field names kept so any msgpack tool can read the payload): the
+state as 96 float32 bytes makes a typical message 237 bytes; as a list of 24 msgpack floats it
+would be 358 (float64) or 250 (float32) bytes, and float32 lists would also cost every other
+float its precision. So states (and batch states) travel as float32 bytes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import ValidationError
+
+from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, WireTensor, WireWeights, weights_checksum
+
+DEFAULT_MAX_BYTES = 16 * 1024 * 1024
+Msg = TypeVar("Msg")
+_F32 = np.dtype("<f4")
+
+
+class CodecError(ValueError):
+    """A payload or weight set that cannot be used; the message says why in one line."""
+
+
+def encode(msg: Any) -> bytes:
+    """The msgpack bytes of one message (a model from :mod:`common.messages`)."""
+    if type(msg) not in MESSAGE_TYPES.values():
+        raise CodecError(f"cannot encode {type(msg).__name__}: not a DUCF message")
+    return msgpack.packb(msg.model_dump(), use_bin_type=True)
+
+
+def _as_bytes(payload: Any) -> bytes:
+    if hasattr(payload, "to_bytes"):  # zenoh.ZBytes, without importing zenoh here
+        return payload.to_bytes()
+    if isinstance(payload, (bytes, bytearray, memoryview)):
+        return bytes(payload)
+    raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
+
+
+def _one_line(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "message"
+    more = f" (+{exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{more}"
+
+
+def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_bytes: int = DEFAULT_MAX_BYTES) -> Msg:
+    """Parse and validate one payload as one of the ``expected`` message classes."""
+    expected_types = expected if isinstance(expected, tuple) else (expected,)
+    data = _as_bytes(payload)
+    if len(data) > max_bytes:
+        raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=False)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise CodecError(f"payload is not valid msgpack ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise CodecError(f"payload is not a msgpack map (got {type(obj).__name__})")
+    kind = obj.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise CodecError(f"unknown message kind {kind!r}")
+    if cls not in expected_types:
+        names = ", ".join(t.model_fields["kind"].default for t in expected_types)
+        raise CodecError(f"unexpected message kind {kind!r} (expected {names})")
+    if obj.get("schema_version") != SCHEMA_VERSION:
+        raise CodecError(f"{kind}: unsupported schema_version {obj.get('schema_version')!r} (expected {SCHEMA_VERSION})")
+    try:
+        return cls.model_validate(obj, strict=True)
+    except ValidationError as exc:
+        raise CodecError(f"invalid {kind}: {_one_line(exc)}") from None
+
+
+def weights_to_wire(arrays: Mapping[str, np.ndarray]) -> WireWeights:
+    """float32 wire form of named arrays (cast from any float dtype); NaN/inf raise CodecError."""
+    try:
+        tensors = {}
+        for name, array in arrays.items():
+            a = np.ascontiguousarray(array, dtype=_F32)
+            tensors[name] = WireTensor(shape=a.shape, data=a.tobytes())
+        return WireWeights(tensors=tensors, checksum=weights_checksum(tensors))
+    except ValidationError as exc:
+        raise CodecError(f"cannot send weights: {_one_line(exc)}") from None
+
+
+def check_shapes(shapes: Mapping[str, tuple[int, ...]], expected: Mapping[str, tuple[int, ...]]) -> None:
+    """CodecError unless the names match exactly and every shape equals its expected shape."""
+    missing, extra = sorted(set(expected) - set(shapes)), sorted(set(shapes) - set(expected))
+    if missing or extra:
+        raise CodecError(f"weight names differ: missing {missing}, unexpected {extra}")
+    for name, shape in expected.items():
+        if tuple(shapes[name]) != tuple(shape):
+            raise CodecError(f"weight {name!r} has shape {tuple(shapes[name])}, expected {tuple(shape)}")
+
+
+def wire_to_arrays(wire: WireWeights, expected_shapes: Mapping[str, tuple[int, ...]] | None = None) -> dict[str, np.ndarray]:
+    """Writable float32 arrays of a validated weight set, shape-checked when ``expected_shapes`` is given."""
+    if expected_shapes is not None:
+        check_shapes({n: t.shape for n, t in wire.tensors.items()}, expected_shapes)
+    return {n: np.frombuffer(t.data, dtype=_F32).reshape(t.shape).astype(np.float32) for n, t in wire.tensors.items()}

@@ -1,0 +1,189 @@
+"""The one place DUCF's configuration lives.
+
+Every tier reads a :class:`DUCFConfig`: pydantic models carrying the paper's defaults (Table
+"Experimental Parameters", Table "Parameters for Neural Networks") plus the choices DESIGN.md and
+docs/DESIGN-CHOICES.md make where the paper is silent. A config loads from a TOML file whose tables
+mirror the sections below (``[world]``, ``[rule]`` …) and takes dotted overrides from the command line
+(``--set rule.variant=paper``).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names it."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class WorldParams(_Section):
+    """The intersection (DESIGN.md §3)."""
+
+    lane_length: float = Field(150.0, gt=0, description="entry distance to the centre (m)")
+    conflict_offset: float = Field(5.0, gt=0, description="conflict points at ±offset from centre (m)")
+    vehicle_length: float = Field(2.0, gt=0)
+    collision_distance: float = Field(2.0, gt=0, description="centre-to-centre collision distance (m)")
+    v_min: float = Field(6.0, ge=0)
+    v_max: float = Field(13.0, gt=0)
+    v_init: float = Field(10.0, gt=0)
+    a_min: float = Field(-3.0, lt=0)
+    a_max: float = Field(3.0, gt=0)
+    dt: float = Field(0.1, gt=0, le=1.0, description="step T (s)")
+    headway_floor: float = Field(1.0, ge=0, description="minimum headway between Poisson arrivals (s)")
+    entry_gap: float = Field(10.0, ge=0, description="an arrival enters once its lane's last vehicle is this far in (m)")
+
+    @model_validator(mode="after")
+    def _check_ranges(self) -> "WorldParams":
+        if not self.v_min < self.v_max:
+            raise ValueError("v_min must be below v_max")
+        if not self.v_min <= self.v_init <= self.v_max:
+            raise ValueError("v_init must lie in [v_min, v_max]")
+        if self.lane_length <= self.conflict_offset:
+            raise ValueError("lane_length must exceed conflict_offset")
+        return self
+
+    @property
+    def exit_position(self) -> float:
+        """Control ends once a vehicle has passed its last conflict point."""
+        return -self.conflict_offset
+
+    @property
+    def road_length(self) -> float:
+        """l_road of Eq. (metric_eff): the controlled path, entry to last conflict point."""
+        return self.lane_length + self.conflict_offset
+
+
+class RuleParams(_Section):
+    """The expert: `paper` is Eqs. 8–12 as written, `default` the collision-free reservation expert."""
+
+    variant: Literal["default", "paper"] = "default"
+    # Safety value, Eqs. 8–12 (paper's table)
+    alpha_s: float = 10.0
+    beta_s: float = 10.0
+    alpha_t: float = 1.5
+    beta_t: float = 2.0
+    alpha_acc: float = 1.5
+    beta_acc: float = 12.0
+    lambda_acc: float = 0.2
+    sv_max: float = 20.0
+    sv_min: float = -20.0
+    eta: float = Field(3.0, gt=0)
+    d_threshold: float = Field(10.0, gt=0)
+    entry_override: bool = True
+    entry_zone: float = Field(50.0, ge=0, description="the authors' same-lane override acts more than this far out (m)")
+    arrival_time_filter: float | None = Field(None, gt=0, description="skip crossing vehicles whose CP arrival differs by more (s)")
+    # Default expert: conflict-point time slots (docs/DESIGN-CHOICES.md)
+    slot_separation: float = Field(0.45, gt=0, description="min time between two crossing vehicles at a conflict point (s)")
+    lane_headway: float = Field(0.8, gt=0, description="min time between same-lane vehicles at their first conflict point (s)")
+    comfort_accel: float = Field(2.0, gt=0, description="acceleration the planned profile uses (m/s²)")
+    jerk_limit: float = Field(5.0, gt=0, description="max |Δa|/T of the default expert (m/s³)")
+    tracking_gain: float = Field(1.5, gt=0, description="speed-tracking gain (1/s)")
+    plan_margin: float = Field(0.05, ge=0, description="slack added to the earliest feasible slot (s)")
+    follow_min_gap: float = Field(2.0, ge=0, description="same-lane standstill gap of the safety bound (m)")
+    follow_time_gap: float = Field(0.4, ge=0, description="same-lane time gap of the safety bound (s)")
+
+
+class StateParams(_Section):
+    n_neighbors: Literal[5] = Field(5, description="d = 4·(1+n) = 24 is fixed by the wire format")
+    pad_gap: float = Field(200.0, description="gap feature of an absent neighbour (m)")
+
+
+class LearningParams(_Section):
+    batch_size: int = Field(48, ge=2)
+    lr: float = Field(1e-3, gt=0)
+    lr_final: float = Field(0.0, ge=0)
+    total_steps: int = Field(6000, ge=1, description="gradient steps over which lr decays linearly to lr_final")
+    steps_per_sim_second: float = Field(10.0, gt=0, description="gradient steps per simulated second of experience")
+    discard_factor: float = Field(0.0, ge=0, lt=1, description="p of Eq. 13")
+    mix_epsilon: float = Field(0.5, ge=0, le=1, description="ε of Eq. (weighted_operation)")
+    hidden: int = Field(64, ge=1)
+    seed: int = 0
+
+
+class FederationParams(_Section):
+    rounds: int = Field(5, ge=1)
+    strategy: Literal["density", "uniform", "samples"] = "density"
+    server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (DESIGN.md §4)")
+    round_deadline_s: float = Field(60.0, gt=0)
+    quorum: int = Field(1, ge=1)
+    local_steps: int = Field(200, ge=1, description="gradient steps an edge trainer takes per round")
+    checkpoint_dir: str = "runs/aggregator"
+
+
+class StoreParams(_Section):
+    path: str = "runs/experience"
+    max_records: int = Field(200_000, ge=1, description="oldest records are dropped past this")
+
+
+class ZenohParams(_Section):
+    mode: Literal["client", "peer", "router"] = "client"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    shared_memory: bool = False
+    tls_root_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+
+class DUCFConfig(_Section):
+    world: WorldParams = WorldParams()
+    rule: RuleParams = RuleParams()
+    state: StateParams = StateParams()
+    learning: LearningParams = LearningParams()
+    federation: FederationParams = FederationParams()
+    store: StoreParams = StoreParams()
+    zenoh: ZenohParams = ZenohParams()
+
+
+def _parse_value(text: str) -> Any:
+    """A command-line value read as TOML when it parses (numbers, booleans, arrays), else as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | dict[str, Any]) -> dict[str, Any]:
+    """Dotted overrides (``section.key=value`` strings, or a mapping) on top of a config dict."""
+    items = overrides.items() if isinstance(overrides, dict) else (_split(o) for o in overrides)
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for dotted, value in items:
+        section, _, key = dotted.partition(".")
+        if not key:
+            raise ConfigError(f"override {dotted!r} must be section.key=value")
+        out.setdefault(section, {})[key] = value
+    return out
+
+
+def _split(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must be section.key=value")
+    key, _, value = text.partition("=")
+    return key.strip(), _parse_value(value.strip())
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | dict[str, Any] | None = None) -> DUCFConfig:
+    """Defaults ← TOML file ← overrides; any bad value raises :class:`ConfigError` naming it."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file {path} not found") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from exc
+    data = apply_overrides(data, overrides or [])
+    try:
+        return DUCFConfig.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"bad config value {where}: {first['msg']}") from exc

@@ -1,0 +1,150 @@
+"""Cyber-lane projection and the d = 24 neighbour state (paper Section III-C, DESIGN.md §3).
+
+For an ego vehicle on lane i, every vehicle on i and on the two lanes crossing i is placed on i's
+*cyber lane*: a crossing vehicle keeps its signed distance to the conflict point it shares with ego.
+All functions are vectorized over (intersection, lane, slot) and do no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.fleet import Fleet
+from common.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SOURCE_CP_SIGN
+
+FEATURES_PER_VEHICLE = 4  # position (or gap), velocity, acceleration, last action
+
+
+def state_dim(n_neighbors: int) -> int:
+    return FEATURES_PER_VEHICLE * (1 + n_neighbors)
+
+
+@dataclass
+class CyberLane:
+    """Every ego's view of its cyber lane: arrays of shape (B, 4, K, 3K) over (ego, candidate).
+
+    Candidates are the slots of ego's lane, then of its first-cross lane, then its second-cross lane.
+    """
+
+    gap: np.ndarray  # projected candidate position − ego position (m); < 0 means ahead of ego
+    valid: np.ndarray  # candidate exists, is not ego, and passed the optional arrival-time filter
+    velocity: np.ndarray  # candidate's (B, 4, 1, 3K) fields, broadcast over egos
+    acceleration: np.ndarray
+    last_action: np.ndarray
+
+
+def _gather_sources(field: np.ndarray) -> np.ndarray:
+    """(B, 4, K) → (B, 4, 3K): for each ego lane, the field over its cyber-lane source lanes."""
+    b, _, k = field.shape
+    return field[:, CYBER_LANE_SOURCES, :].reshape(b, 4, 3 * k)
+
+
+def cyber_lane(fleet: Fleet, offset: float, arrival_time_filter: float | None = None) -> CyberLane:
+    """Project every vehicle onto every ego's cyber lane."""
+    b, _, k = fleet.position.shape
+    shift = np.repeat(PROJECTION_SIGN * offset, k)  # (3K,)
+    projected = _gather_sources(fleet.position) + shift
+    cand_active = _gather_sources(fleet.active)
+    ego_pos = fleet.position[..., None]
+    gap = projected[:, :, None, :] - ego_pos
+    not_self = np.ones((k, 3 * k), dtype=bool)
+    not_self[:, :k] = ~np.eye(k, dtype=bool)
+    valid = cand_active[:, :, None, :] & fleet.active[..., None] & not_self
+    velocity = _gather_sources(fleet.velocity)[:, :, None, :]
+    if arrival_time_filter is not None:
+        ego_sign = np.repeat(EGO_CP_SIGN, k)
+        src_sign = np.repeat(SOURCE_CP_SIGN, k)
+        raw = _gather_sources(fleet.position)[:, :, None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_ego = (ego_pos - ego_sign * offset) / fleet.velocity[..., None]
+            t_cand = (raw - src_sign * offset) / velocity
+        crossing = np.repeat(np.array([False, True, True]), k)
+        valid &= ~crossing | (np.abs(t_ego - t_cand) <= arrival_time_filter)
+    return CyberLane(
+        gap=gap,
+        valid=valid,
+        velocity=velocity,
+        acceleration=_gather_sources(fleet.acceleration)[:, :, None, :],
+        last_action=_gather_sources(fleet.last_action)[:, :, None, :],
+    )
+
+
+def cyber_lane_neighbors(view: CyberLane, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (B, 4, K, n) of the n candidates nearest to ego by |gap|, nearest first, and which exist."""
+    distance = np.where(view.valid, np.abs(view.gap), np.inf)
+    m = distance.shape[-1]
+    if m > n:
+        part = np.argpartition(distance, n - 1, axis=-1)[..., :n]
+    else:
+        part = np.broadcast_to(np.arange(m), distance.shape[:-1] + (m,))
+    order = np.argsort(np.take_along_axis(distance, part, axis=-1), axis=-1, kind="stable")
+    idx = np.take_along_axis(part, order, axis=-1)
+    found = np.isfinite(np.take_along_axis(distance, idx, axis=-1))
+    if m < n:  # fewer candidates than neighbours: pad with "absent"
+        pad = n - m
+        idx = np.concatenate([idx, np.zeros(idx.shape[:-1] + (pad,), dtype=idx.dtype)], axis=-1)
+        found = np.concatenate([found, np.zeros(found.shape[:-1] + (pad,), dtype=bool)], axis=-1)
+    return idx, found
+
+
+def cyber_lane_state(
+    fleet: Fleet,
+    offset: float,
+    n_neighbors: int = 5,
+    pad_gap: float = 200.0,
+    arrival_time_filter: float | None = None,
+    view: CyberLane | None = None,
+) -> np.ndarray:
+    """The state of every slot, (B, 4, K, 4·(1+n)) float32: ego [position, v, a, last action], then
+    per neighbour (nearest first) [gap, v, a, last action]; absent neighbours are [pad_gap, 0, 0, 0]."""
+    view = view if view is not None else cyber_lane(fleet, offset, arrival_time_filter)
+    idx, found = cyber_lane_neighbors(view, n_neighbors)
+    shape = view.gap.shape
+
+    def pick(field: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(np.broadcast_to(field, shape), idx, axis=-1)
+
+    neigh = np.stack([pick(view.gap), pick(view.velocity), pick(view.acceleration), pick(view.last_action)], -1)
+    absent = np.array([pad_gap, 0.0, 0.0, 0.0])
+    neigh = np.where(found[..., None], neigh, absent)
+    ego = np.stack([fleet.position, fleet.velocity, fleet.acceleration, fleet.last_action], axis=-1)
+    state = np.concatenate([ego, neigh.reshape(shape[:3] + (FEATURES_PER_VEHICLE * n_neighbors,))], axis=-1)
+    return state.astype(np.float32)
+
+
+@dataclass
+class FrontBack:
+    """Nearest cyber-lane vehicle ahead (gap ≤ 0) and behind (gap > 0) of each ego; inf when none."""
+
+    d_front: np.ndarray
+    d_back: np.ndarray
+    v_front: np.ndarray
+    v_back: np.ndarray
+    a_front: np.ndarray
+
+
+def nearest_front_back(view: CyberLane, candidates: slice = slice(None)) -> FrontBack:
+    """Front and back neighbours; `candidates` restricts the search (e.g. to ego's own lane)."""
+    gap = view.gap[..., candidates]
+    valid = view.valid[..., candidates]
+    front_d = np.where(valid & (gap <= 0), -gap, np.inf)
+    back_d = np.where(valid & (gap > 0), gap, np.inf)
+    fi = np.argmin(front_d, axis=-1)[..., None]
+    bi = np.argmin(back_d, axis=-1)[..., None]
+    shape = gap.shape
+
+    def at(field: np.ndarray, i: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(np.broadcast_to(field[..., candidates], shape), i, axis=-1)[..., 0]
+
+    d_front = np.take_along_axis(front_d, fi, axis=-1)[..., 0]
+    d_back = np.take_along_axis(back_d, bi, axis=-1)[..., 0]
+    has_front, has_back = np.isfinite(d_front), np.isfinite(d_back)
+    return FrontBack(
+        d_front=d_front,
+        d_back=d_back,
+        v_front=np.where(has_front, at(view.velocity, fi), np.nan),
+        v_back=np.where(has_back, at(view.velocity, bi), np.nan),
+        a_front=np.where(has_front, at(view.acceleration, fi), 0.0),
+    )

@@ -1,0 +1,110 @@
+"""The one module that owns DUCF's Zenoh key expressions (DESIGN.md §2).
+
+Every tier builds and parses keys here, so a renamed key changes in one place and a malformed id
+(one with ``/``, ``*`` or ``$`` that would widen or break a key expression) is refused at the edge.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "ducf"
+_ID = "[A-Za-z0-9_-]+"
+_ID_RE = re.compile(f"^{_ID}$")
+_EXPERIENCE_RE = re.compile(f"^{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience$")
+_CLOUD_UPDATE_RE = re.compile(f"^{PREFIX}/cloud/update/({_ID})$")
+_ALIVE_RE = re.compile(f"^{PREFIX}/alive/({_ID})/({_ID})$")
+
+ROLE_VI = "vehicle_interactor"
+ROLE_ET = "edge_trainer"
+ROLE_CA = "cloud_aggregator"
+
+CLOUD_ROUND = f"{PREFIX}/cloud/round"
+ALIVE_ALL = f"{PREFIX}/alive/**"
+
+
+def check_id(value: object, what: str = "id") -> str:
+    """``value`` if it is a non-empty ``[A-Za-z0-9_-]+`` string, else ValueError naming ``what``."""
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ValueError(f"{what} must be a non-empty string of letters, digits, '_' or '-', got {value!r}")
+    return value
+
+
+def experience(x: str, vid: str) -> str:
+    """Where vehicle ``vid`` of intersection ``x`` publishes its own experience."""
+    return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/vehicle/{check_id(vid, 'vehicle id')}/experience"
+
+
+def experience_all(x: str) -> str:
+    """What the edge trainer of ``x`` subscribes to: every vehicle's experience."""
+    return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/vehicle/*/experience"
+
+
+def experience_batch(x: str) -> str:
+    """The optional batched mode: one message per step for all vehicles of ``x``."""
+    return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/experience_batch"
+
+
+def _edge(x: str, leaf: str) -> str:
+    return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/{leaf}"
+
+
+def edge_model(x: str) -> str:
+    """Edge model of ``x``: published on update and served by a queryable (newest)."""
+    return _edge(x, "model")
+
+
+def edge_threshold(x: str) -> str:
+    return _edge(x, "threshold")
+
+
+def edge_metrics(x: str) -> str:
+    return _edge(x, "metrics")
+
+
+def edge_metrics_all() -> str:
+    return f"{PREFIX}/edge/*/metrics"
+
+
+def cloud_update(x: str) -> str:
+    """Where the edge trainer of ``x`` sends its local model of a round."""
+    return f"{PREFIX}/cloud/update/{check_id(x, 'intersection id')}"
+
+
+def cloud_update_all() -> str:
+    return f"{PREFIX}/cloud/update/*"
+
+
+def cloud_model() -> str:
+    """The newest global model: published each round and served by a queryable."""
+    return f"{PREFIX}/cloud/model"
+
+
+def alive(role: str, node_id: str) -> str:
+    """Liveliness token key of one running node."""
+    return f"{PREFIX}/alive/{check_id(role, 'role')}/{check_id(node_id, 'node id')}"
+
+
+def _parse(regex: re.Pattern[str], key: object, what: str) -> tuple[str, ...]:
+    match = regex.match(str(key))
+    if match is None:
+        raise ValueError(f"{str(key)!r} is not {what}")
+    return match.groups()
+
+
+def parse_experience_key(key: object) -> tuple[str, str]:
+    """``(intersection, vehicle_id)`` of an experience key (a str or a zenoh.KeyExpr)."""
+    x, vid = _parse(_EXPERIENCE_RE, key, f"an experience key ({PREFIX}/edge/<x>/vehicle/<vid>/experience)")
+    return x, vid
+
+
+def parse_cloud_update_key(key: object) -> str:
+    """The intersection id of a ``ducf/cloud/update/<x>`` key."""
+    (x,) = _parse(_CLOUD_UPDATE_RE, key, f"a cloud update key ({PREFIX}/cloud/update/<x>)")
+    return x
+
+
+def parse_alive_key(key: object) -> tuple[str, str]:
+    """``(role, node_id)`` of a liveliness key."""
+    role, node_id = _parse(_ALIVE_RE, key, f"a liveliness key ({PREFIX}/alive/<role>/<id>)")
+    return role, node_id

@@ -1,0 +1,238 @@
+"""Pydantic schemas of every DUCF payload (DESIGN.md §2).
+
+Each message carries ``schema_version`` and a ``kind`` literal so a receiver can dispatch and refuse
+what it does not understand before touching the fields. All floats must be finite: a NaN that got
+onto the wire would silently poison a store, a threshold or an aggregate. Weights are float32 bytes
+with a checksum (:class:`WireWeights`), never pickle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, model_validator
+
+from common.keys import check_id
+
+SCHEMA_VERSION = 1
+STATE_DIM = 24
+_F32 = np.dtype("<f4")
+
+
+class _Wire(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# ---------------------------------------------------------------------------------------- weights
+
+def weights_checksum(tensors: dict[str, "WireTensor"]) -> str:
+    """sha256 hex over ``name\\0shape\\0data`` of every tensor in sorted name order."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name]
+        digest.update(name.encode() + b"\0" + ",".join(map(str, tensor.shape)).encode() + b"\0")
+        digest.update(tensor.data)
+    return digest.hexdigest()
+
+
+class WireTensor(_Wire):
+    """One float32 tensor as little-endian bytes; the data length must match the shape."""
+
+    shape: tuple[Annotated[int, Field(ge=0)], ...] = Field(max_length=8)
+    dtype: str = "float32"
+    data: bytes = Field(strict=True)
+
+    @model_validator(mode="after")
+    def _check(self) -> "WireTensor":
+        if self.dtype != "float32":
+            raise ValueError(f"weight dtype {self.dtype!r} is not supported (only float32)")
+        expected = math.prod(self.shape) * _F32.itemsize
+        if len(self.data) != expected:
+            raise ValueError(f"weight data has {len(self.data)} bytes, shape {list(self.shape)} needs {expected}")
+        if not np.isfinite(np.frombuffer(self.data, dtype=_F32)).all():
+            raise ValueError("weights contain NaN or inf")
+        return self
+
+
+class WireWeights(_Wire):
+    """Named float32 tensors plus a checksum over names, shapes and data (see :func:`weights_checksum`)."""
+
+    tensors: dict[Annotated[str, Field(min_length=1, max_length=200)], WireTensor]
+    checksum: str
+
+    @model_validator(mode="after")
+    def _check_sum(self) -> "WireWeights":
+        if weights_checksum(self.tensors) != self.checksum:
+            raise ValueError("weight checksum mismatch")
+        return self
+
+
+# ------------------------------------------------------------------------------- field helpers
+
+def _to_f32(value: Any, what: str) -> np.ndarray:
+    """float32 array from bytes (the wire form) or any array-like; refuses NaN/inf and overflow."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        if len(value) % _F32.itemsize:
+            raise ValueError(f"{what} bytes length {len(value)} is not a multiple of 4")
+        array = np.frombuffer(value, dtype=_F32)
+    else:
+        with np.errstate(over="ignore"):
+            array = np.asarray(value, dtype=np.float64).astype(np.float32)
+    if not np.isfinite(array).all():
+        raise ValueError(f"{what} contains NaN or inf (or a value beyond float32)")
+    return array
+
+
+def _state(value: Any) -> tuple[float, ...]:
+    array = _to_f32(value, "state")
+    if array.shape != (STATE_DIM,):
+        raise ValueError(f"state must have {STATE_DIM} values, got shape {array.shape}")
+    return tuple(array.tolist())
+
+
+def _states(value: Any) -> tuple[tuple[float, ...], ...]:
+    array = _to_f32(value, "states")
+    if array.ndim == 1 and array.size % STATE_DIM == 0:
+        array = array.reshape(-1, STATE_DIM)
+    if array.ndim != 2 or array.shape[1] != STATE_DIM:
+        raise ValueError(f"states must have shape (n, {STATE_DIM}), got {array.shape}")
+    return tuple(map(tuple, array.tolist()))
+
+
+def _f32_bytes(value: Any) -> bytes:
+    return np.asarray(value, dtype=_F32).tobytes()
+
+
+# In memory a state is a tuple of floats (exactly float32 values); on the wire it is 96 float32 bytes.
+State = Annotated[tuple[float, ...], BeforeValidator(_state), PlainSerializer(_f32_bytes)]
+States = Annotated[tuple[tuple[float, ...], ...], BeforeValidator(_states), PlainSerializer(_f32_bytes)]
+IntersectionId = Annotated[str, AfterValidator(lambda v: check_id(v, "intersection id"))]
+VehicleId = Annotated[str, AfterValidator(lambda v: check_id(v, "vehicle id"))]
+NonNeg = Annotated[float, Field(ge=0)]
+Count = Annotated[int, Field(ge=0)]
+
+
+# ------------------------------------------------------------------------------------ messages
+
+class Experience(_Wire):
+    """One vehicle's (s, a_rule) at one step, with the loss it was selected on (None: no model yet)."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["experience"] = "experience"
+    intersection: IntersectionId
+    vehicle_id: VehicleId
+    state: State
+    rule_action: float
+    model_version: Count
+    sim_time: NonNeg
+    loss: NonNeg | None = None
+
+    def state_array(self) -> np.ndarray:
+        return np.asarray(self.state, dtype=np.float32)
+
+
+class ExperienceBatch(_Wire):
+    """The optional batched mode: the fields of n experiences as parallel arrays."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["experience_batch"] = "experience_batch"
+    intersection: IntersectionId
+    vehicle_ids: tuple[VehicleId, ...]
+    states: States
+    rule_actions: tuple[float, ...]
+    model_versions: tuple[Count, ...]
+    sim_times: tuple[NonNeg, ...]
+    losses: tuple[NonNeg | None, ...]
+
+    @model_validator(mode="after")
+    def _same_lengths(self) -> "ExperienceBatch":
+        n = len(self.vehicle_ids)
+        fields = ("states", "rule_actions", "model_versions", "sim_times", "losses")
+        bad = [f"{f}={len(getattr(self, f))}" for f in fields if len(getattr(self, f)) != n]
+        if bad:
+            raise ValueError(f"batch arrays must all have {n} entries (vehicle_ids), got {', '.join(bad)}")
+        return self
+
+    def states_array(self) -> np.ndarray:
+        return np.asarray(self.states, dtype=np.float32).reshape(-1, STATE_DIM)
+
+
+class EdgeModel(_Wire):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["edge_model"] = "edge_model"
+    intersection: IntersectionId
+    version: Count
+    weights: WireWeights
+
+
+class Threshold(_Wire):
+    """Loss threshold Th of Eq. 13 (None: upload everything) for vehicles of one intersection."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["threshold"] = "threshold"
+    intersection: IntersectionId
+    threshold: NonNeg | None
+    model_version: Count
+    discard_factor: Annotated[float, Field(ge=0, lt=1)]
+
+
+class EdgeMetrics(_Wire):
+    """Per-episode figures of one intersection (Section V-B) and its upload counters."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["edge_metrics"] = "edge_metrics"
+    intersection: IntersectionId
+    episode: Count
+    sim_time: NonNeg
+    vehicles: Count
+    collided: Count
+    collision_ratio: Annotated[float, Field(ge=0, le=1)]
+    mean_velocity: NonNeg
+    discomfort_sum: NonNeg
+    discomfort_per_step: NonNeg
+    waiting: Count
+    generated: Count
+    uploaded: Count
+    discarded: Count
+    bytes_sent: Count
+
+
+class RoundStart(_Wire):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["round_start"] = "round_start"
+    round: Count
+    weights: WireWeights
+    deadline_s: Annotated[float, Field(gt=0)]
+    strategy: Annotated[str, Field(min_length=1)]
+    global_version: Count
+
+
+class LocalUpdate(_Wire):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["local_update"] = "local_update"
+    round: Count
+    intersection: IntersectionId
+    weights: WireWeights
+    density: Annotated[float, Field(gt=0)]
+    samples: Count
+    train_loss: NonNeg
+    steps: Count
+
+
+class GlobalModel(_Wire):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["global_model"] = "global_model"
+    round: Count
+    version: Count
+    weights: WireWeights
+    strategy: Annotated[str, Field(min_length=1)]
+
+
+Message = Experience | ExperienceBatch | EdgeModel | Threshold | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
+MESSAGE_TYPES: dict[str, type[_Wire]] = {
+    cls.model_fields["kind"].default: cls
+    for cls in (Experience, ExperienceBatch, EdgeModel, Threshold, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
+}

@@ -1,0 +1,1 @@
+"""Vehicle interactor tier: the intersection world, experience selection, the VI daemon."""

@@ -1,0 +1,259 @@
+"""A batch of intersections stepped together: arrivals, entry, state, action, Eq. 1, collisions, exits.
+
+`World.step` reads top to bottom as one step of the simulation. Everything heavy is a pure function
+over (intersection, lane, slot) arrays from `common/` or `physics`; the World only keeps the state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import DUCFConfig
+from common.cyber_lane import cyber_lane, cyber_lane_state
+from common.fleet import Fleet
+from common.geometry import N_LANES
+from common.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
+from common.rule import MODES, mix_actions, plan_slots, rule_action
+from vehicle_interactor.arrivals import ArrivalProcess
+from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
+
+Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
+
+
+@dataclass
+class Experience:
+    """What each controlled vehicle saw and did in one step (flat over vehicles)."""
+
+    intersection: np.ndarray  # (n,) int
+    vehicle_id: np.ndarray  # (n,) int64
+    state: np.ndarray  # (n, 24) float32
+    rule_action: np.ndarray  # (n,)
+    model_action: np.ndarray | None  # (n,) or None when no model ran
+    time: float
+
+
+class World:
+    """Intersections b = 0…B−1 at `densities[b]` veh/lane/hour; intersection b draws from seed (seed, b),
+    or from (seeds[b], 0) when `seed` is a sequence, so one batch reproduces the same runs one by one."""
+
+    def __init__(
+        self,
+        config: DUCFConfig,
+        densities: Sequence[float],
+        seed: int | Sequence[int] = 0,
+        capacity: int = 16,
+        record_trajectory: bool = False,
+    ):
+        densities = np.asarray(densities, dtype=float)
+        if densities.ndim != 1 or densities.size == 0:
+            raise ValueError("densities must be a non-empty list")
+        if (densities < 0).any() or not np.isfinite(densities).all():
+            raise ValueError(f"densities must be finite and ≥ 0 veh/lane/hour, got {densities.tolist()}")
+        self.config = config
+        self.world, self.rule = config.world, config.rule
+        self.densities = densities
+        b = densities.size
+        seeds = [[int(seed), i] for i in range(b)] if np.isscalar(seed) else [[int(s), 0] for s in seed]
+        if len(seeds) != b:
+            raise ValueError("one seed per intersection is needed")
+        self.arrivals = ArrivalProcess(
+            densities, [np.random.default_rng(np.random.SeedSequence(s)) for s in seeds], self.world.headway_floor
+        )
+        self.fleet = Fleet.empty(b, capacity)
+        self.queue_time = np.zeros((b, N_LANES, 8))
+        self.queue_id = np.zeros((b, N_LANES, 8), dtype=np.int64)
+        self.queue_head = np.zeros((b, N_LANES), dtype=np.int64)
+        self.queue_count = np.zeros((b, N_LANES), dtype=np.int64)
+        self.next_id = np.zeros(b, dtype=np.int64)
+        self.tally = Tally.zeros(b)
+        self.step_index = 0
+        self.vehicle_steps = 0
+        self.trajectory: list[np.ndarray] | None = [] if record_trajectory else None
+        self.vehicle_log: list[tuple] | None = [] if record_trajectory else None
+
+    # ------------------------------------------------------------------ time
+    @property
+    def batch(self) -> int:
+        return self.densities.size
+
+    @property
+    def time(self) -> float:
+        return self.step_index * self.world.dt
+
+    # ------------------------------------------------------------------ one step
+    def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False) -> Experience | None:
+        if mode not in MODES:
+            raise ValueError(f"unknown driving mode {mode!r}; expected one of {', '.join(MODES)}")
+        if mode != "rule" and model is None:
+            raise ValueError(f"mode {mode!r} needs a model")
+        now = self.time
+        self._admit_arrivals(now)
+        self._enter_vehicles(now)
+        k = self.fleet.used_slots()
+        experience = None
+        if k:
+            fleet = self.fleet.view(k)
+            experience = self._act(fleet, now, mode, model, want_experience)
+        self.step_index += 1
+        if k:
+            self._collide_and_exit(self.fleet.view(k), self.time)
+        return experience
+
+    def run(self, seconds: float, mode: str = "rule", model: Model | None = None) -> list[dict]:
+        for _ in range(int(round(seconds / self.world.dt))):
+            self.step(mode, model)
+        return self.metrics()
+
+    def metrics(self) -> list[dict]:
+        return summarize(self.tally, self.queue_count.sum(axis=1))
+
+    # ------------------------------------------------------------------ parts of a step
+    def _admit_arrivals(self, now: float) -> None:
+        bs, ls, ts = self.arrivals.due(now)
+        if bs.size == 0:
+            return
+        order = np.lexsort((ts, bs))  # per intersection in time order, so ids follow arrival order
+        bs, ls, ts = bs[order], ls[order], ts[order]
+        first = np.searchsorted(bs, bs)  # index of each intersection's first arrival in this batch
+        ids = self.next_id[bs] + (np.arange(bs.size) - first)
+        np.add.at(self.next_id, bs, 1)
+        for j in range(bs.size):  # queue insertion is ordered per lane; arrivals are a handful a step
+            self._enqueue(bs[j], ls[j], ts[j], ids[j])
+
+    def _enqueue(self, b: int, lane: int, t: float, vid: int) -> None:
+        if self.queue_count[b, lane] == self.queue_time.shape[2]:
+            self._grow_queue()
+        q = self.queue_time.shape[2]
+        slot = (self.queue_head[b, lane] + self.queue_count[b, lane]) % q
+        self.queue_time[b, lane, slot] = t
+        self.queue_id[b, lane, slot] = vid
+        self.queue_count[b, lane] += 1
+
+    def _grow_queue(self) -> None:
+        """Double the entry-queue rings, unrolled so that every head is at 0."""
+        q = self.queue_time.shape[2]
+        order = (self.queue_head[..., None] + np.arange(q)) % q
+        for name in ("queue_time", "queue_id"):
+            unrolled = np.take_along_axis(getattr(self, name), order, axis=2)
+            setattr(self, name, np.concatenate([unrolled, np.zeros_like(unrolled)], axis=2))
+        self.queue_head[:] = 0
+
+    def _enter_vehicles(self, now: float) -> None:
+        w = self.world
+        for lane in range(N_LANES):
+            fleet = self.fleet
+            last = np.where(fleet.active[:, lane], fleet.position[:, lane], -np.inf).max(axis=1)
+            ready = (self.queue_count[:, lane] > 0) & (last <= w.lane_length - w.entry_gap)
+            bs = np.nonzero(ready)[0]
+            if bs.size == 0:
+                continue
+            plan = np.full(bs.size, np.nan)
+            if self.rule.variant == "default":
+                plan, feasible = plan_slots(fleet, lane, bs, now, w, self.rule)
+                bs, plan = bs[feasible], plan[feasible]
+                if bs.size == 0:
+                    continue
+            free = ~fleet.active[bs, lane]
+            if not free.any(axis=1).all():
+                self.fleet = fleet = fleet.grown(2 * fleet.capacity)
+                free = ~fleet.active[bs, lane]
+            slot = np.argmax(free, axis=1)
+            head = self.queue_head[bs, lane]
+            q = self.queue_time.shape[2]
+            for name, value in (
+                ("active", True),
+                ("position", w.lane_length),
+                ("velocity", w.v_init),
+                ("acceleration", 0.0),
+                ("last_action", 0.0),
+                ("vehicle_id", self.queue_id[bs, lane, head]),
+                ("arrival_time", self.queue_time[bs, lane, head]),
+                ("entry_time", now),
+                ("steps", 0),
+                ("jerk_sq_sum", 0.0),
+                ("collided", False),
+                ("plan_time", plan),
+            ):
+                getattr(fleet, name)[bs, lane, slot] = value
+            self.queue_head[bs, lane] = (head + 1) % q
+            self.queue_count[bs, lane] -= 1
+            count_entries(self.tally, np.bincount(bs, minlength=self.batch))
+
+    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> Experience | None:
+        w, r = self.world, self.rule
+        needs_state = want_experience or mode != "rule"
+        view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter) if needs_state or r.variant == "paper" else None
+        a_rule = rule_action(fleet, now, w, r, view)
+        active = fleet.active
+        a_model = None
+        experience = None
+        if needs_state:
+            state = cyber_lane_state(fleet, w.conflict_offset, self.config.state.n_neighbors, self.config.state.pad_gap, view=view)
+            flat_state = state[active]
+            if model is not None and flat_state.shape[0]:
+                a_model = np.zeros(active.shape)
+                a_model[active] = np.asarray(model(flat_state), dtype=float).reshape(-1)
+            if want_experience:
+                experience = Experience(
+                    intersection=np.nonzero(active)[0],
+                    vehicle_id=fleet.vehicle_id[active],
+                    state=flat_state,
+                    rule_action=a_rule[active],
+                    model_action=None if a_model is None else a_model[active],
+                    time=now,
+                )
+        if mode != "rule" and a_model is None:
+            a_model = np.zeros(active.shape)
+        action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
+        position, velocity, acceleration, command = kinematics(fleet.position, fleet.velocity, action, w)
+        jerk = jerk_squared(acceleration, fleet.acceleration, w.dt)
+        for name, value in (
+            ("position", position),
+            ("velocity", velocity),
+            ("acceleration", acceleration),
+            ("last_action", command),
+        ):
+            np.copyto(getattr(fleet, name), value, where=active)
+        fleet.jerk_sq_sum += np.where(active, jerk, 0.0)
+        fleet.steps += active
+        self.vehicle_steps += int(active.sum())
+        return experience
+
+    def _collide_and_exit(self, fleet: Fleet, now: float) -> None:
+        w = self.world
+        hit = colliding(fleet, w)
+        count_new_collisions(self.tally, hit & ~fleet.collided)
+        fleet.collided |= hit
+        if self.trajectory is not None:
+            self._record_rows(fleet, now)
+        exiting = fleet.active & (fleet.position < w.exit_position)
+        if exiting.any():
+            count_exits(self.tally, exiting, now - fleet.arrival_time, fleet.jerk_sq_sum, fleet.steps, w.road_length)
+            if self.vehicle_log is not None:
+                self.vehicle_log += self._vehicle_rows(fleet, exiting, now)
+            fleet.active &= ~exiting
+            fleet.plan_time[exiting] = np.nan
+
+    # ------------------------------------------------------------------ trajectory export support
+    def _record_rows(self, fleet: Fleet, now: float) -> None:
+        b, lane, _ = np.nonzero(fleet.active)
+        x, y = vehicle_xy(fleet, self.world)
+        a = fleet.active
+        rows = np.column_stack(
+            [np.full(b.size, now), b, fleet.vehicle_id[a], lane, fleet.position[a], x[a], y[a], fleet.velocity[a], fleet.acceleration[a]]
+        )
+        self.trajectory.append(rows)
+
+    @staticmethod
+    def _vehicle_rows(fleet: Fleet, mask: np.ndarray, exit_time: float | None) -> list[tuple]:
+        b, lane, _ = np.nonzero(mask)
+        fields = (fleet.vehicle_id[mask], fleet.arrival_time[mask], fleet.entry_time[mask], fleet.collided[mask])
+        return [(int(bi), int(v), int(li), float(ta), float(te), bool(c), exit_time) for bi, li, v, ta, te, c in zip(b, lane, *fields)]
+
+    def vehicle_records(self) -> list[tuple]:
+        """(intersection, vehicle_id, lane, arrival, entry, collided, exit or None) of every vehicle that
+        entered: those that exited, then those still controlled."""
+        return self.vehicle_log + self._vehicle_rows(self.fleet, self.fleet.active, None)
