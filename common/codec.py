@@ -13,6 +13,9 @@ float its precision. So states (and batch states) travel as float32 bytes.
 
 from __future__ import annotations
 
+import logging
+import threading
+from collections import Counter
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
@@ -25,6 +28,7 @@ from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, WireTensor, WireWeigh
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 Msg = TypeVar("Msg")
 _F32 = np.dtype("<f4")
+log = logging.getLogger(__name__)
 
 
 class CodecError(ValueError):
@@ -72,12 +76,35 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
     if cls not in expected_types:
         names = ", ".join(t.model_fields["kind"].default for t in expected_types)
         raise CodecError(f"unexpected message kind {kind!r} (expected {names})")
-    if obj.get("schema_version") != SCHEMA_VERSION:
-        raise CodecError(f"{kind}: unsupported schema_version {obj.get('schema_version')!r} (expected {SCHEMA_VERSION})")
+    version = obj.get("schema_version")
+    if type(version) is not int or version != SCHEMA_VERSION:  # not bool, not float
+        raise CodecError(f"{kind}: unsupported schema_version {version!r} (expected {SCHEMA_VERSION})")
     try:
         return cls.model_validate(obj, strict=True)
     except ValidationError as exc:
         raise CodecError(f"invalid {kind}: {_one_line(exc)}") from None
+
+
+class RejectCounter:
+    """Decode-or-drop for daemons: counts refused payloads per label, logs the first of each (DESIGN.md §2)."""
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self.counts: Counter[str] = Counter()
+        self._log = logger or log
+        self._lock = threading.Lock()
+
+    def decode(self, payload: Any, expected: type[Msg] | tuple[type[Msg], ...], label: str, *,
+               max_bytes: int = DEFAULT_MAX_BYTES) -> Msg | None:
+        """The message, or None after counting (and, the first time for ``label``, logging) why not."""
+        try:
+            return decode(payload, expected, max_bytes=max_bytes)
+        except CodecError as exc:
+            with self._lock:
+                self.counts[label] += 1
+                first = self.counts[label] == 1
+            if first:
+                self._log.warning("dropped %s payload: %s (further ones are only counted)", label, exc)
+            return None
 
 
 def weights_to_wire(arrays: Mapping[str, np.ndarray]) -> WireWeights:
@@ -102,7 +129,8 @@ def check_shapes(shapes: Mapping[str, tuple[int, ...]], expected: Mapping[str, t
             raise CodecError(f"weight {name!r} has shape {tuple(shapes[name])}, expected {tuple(shape)}")
 
 
-def wire_to_arrays(wire: WireWeights, expected_shapes: Mapping[str, tuple[int, ...]] | None = None) -> dict[str, np.ndarray]:
+def wire_to_arrays(wire: WireWeights,
+                   expected_shapes: Mapping[str, tuple[int, ...]] | None = None) -> dict[str, np.ndarray]:
     """Writable float32 arrays of a validated weight set, shape-checked when ``expected_shapes`` is given."""
     if expected_shapes is not None:
         check_shapes({n: t.shape for n, t in wire.tensors.items()}, expected_shapes)

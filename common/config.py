@@ -106,6 +106,18 @@ class LearningParams(_Section):
     mix_epsilon: float = Field(0.5, ge=0, le=1, description="ε of Eq. (weighted_operation)")
     hidden: int = Field(64, ge=1)
     seed: int = 0
+    publish_every: int = Field(50, ge=1, description="gradient steps between model/threshold publications to vehicles")
+    max_lead_s: float = Field(2.0, ge=0, description="sim seconds a vehicle interactor may run ahead of its trainer's steps (0: free)")
+
+
+class VehicleParams(_Section):
+    """The vehicle interactor daemon."""
+
+    mode: Literal["rule", "model", "model+rule"] = Field("rule", description="driving mode (the rule drives while training)")
+    episode_seconds: float = Field(30.0, gt=0, description="simulated seconds per episode (metrics are published per episode)")
+    episodes: int = Field(0, ge=0, description="episodes to run; 0 runs until stopped")
+    realtime: bool = Field(False, description="step at 10 Hz wall clock instead of as fast as possible")
+    seed: int = 1
 
 
 class FederationParams(_Section):
@@ -113,7 +125,9 @@ class FederationParams(_Section):
     strategy: Literal["density", "uniform", "samples"] = "density"
     server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (DESIGN.md §4)")
     round_deadline_s: float = Field(60.0, gt=0)
-    quorum: int = Field(1, ge=1)
+    quorum: int = Field(1, ge=1, description="fewest updates a round may be aggregated from at its deadline")
+    expected_trainers: int = Field(0, ge=0, description="trainers to wait for before round 0 (0: the quorum)")
+    max_round_retries: int = Field(3, ge=0, description="rounds re-run after a missed quorum before giving up")
     local_steps: int = Field(200, ge=1, description="gradient steps an edge trainer takes per round")
     checkpoint_dir: str = "runs/aggregator"
 
@@ -138,6 +152,7 @@ class DUCFConfig(_Section):
     rule: RuleParams = RuleParams()
     state: StateParams = StateParams()
     learning: LearningParams = LearningParams()
+    vehicle: VehicleParams = VehicleParams()
     federation: FederationParams = FederationParams()
     store: StoreParams = StoreParams()
     zenoh: ZenohParams = ZenohParams()
@@ -153,7 +168,7 @@ def _parse_value(text: str) -> Any:
 
 def apply_overrides(data: dict[str, Any], overrides: list[str] | dict[str, Any]) -> dict[str, Any]:
     """Dotted overrides (``section.key=value`` strings, or a mapping) on top of a config dict."""
-    items = overrides.items() if isinstance(overrides, dict) else (_split(o) for o in overrides)
+    items = overrides.items() if isinstance(overrides, dict) else (split_override(o) for o in overrides)
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for dotted, value in items:
         section, _, key = dotted.partition(".")
@@ -163,7 +178,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | dict[str, Any])
     return out
 
 
-def _split(text: str) -> tuple[str, Any]:
+def split_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ConfigError(f"override {text!r} must be section.key=value")
     key, _, value = text.partition("=")

@@ -10,14 +10,14 @@ import re
 
 PREFIX = "ducf"
 _ID = "[A-Za-z0-9_-]+"
-_ID_RE = re.compile(f"^{_ID}$")
-_EXPERIENCE_RE = re.compile(f"^{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience$")
-_CLOUD_UPDATE_RE = re.compile(f"^{PREFIX}/cloud/update/({_ID})$")
-_ALIVE_RE = re.compile(f"^{PREFIX}/alive/({_ID})/({_ID})$")
+_ID_RE = re.compile(_ID)
+_EXPERIENCE_RE = re.compile(f"{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience")
+_CLOUD_UPDATE_RE = re.compile(f"{PREFIX}/cloud/update/({_ID})")
+_ALIVE_RE = re.compile(f"{PREFIX}/alive/({_ID})/({_ID})")
 
-ROLE_VI = "vehicle_interactor"
-ROLE_ET = "edge_trainer"
-ROLE_CA = "cloud_aggregator"
+ROLE_VI = "vehicle"
+ROLE_ET = "trainer"
+ROLE_CA = "aggregator"
 
 CLOUD_ROUND = f"{PREFIX}/cloud/round"
 ALIVE_ALL = f"{PREFIX}/alive/**"
@@ -25,7 +25,7 @@ ALIVE_ALL = f"{PREFIX}/alive/**"
 
 def check_id(value: object, what: str = "id") -> str:
     """``value`` if it is a non-empty ``[A-Za-z0-9_-]+`` string, else ValueError naming ``what``."""
-    if not isinstance(value, str) or not _ID_RE.match(value):
+    if not isinstance(value, str) or not _ID_RE.fullmatch(value):
         raise ValueError(f"{what} must be a non-empty string of letters, digits, '_' or '-', got {value!r}")
     return value
 
@@ -58,6 +58,11 @@ def edge_threshold(x: str) -> str:
     return _edge(x, "threshold")
 
 
+def edge_clock(x: str) -> str:
+    """VI → ET: the interactor's simulated clock, which paces the trainer's gradient steps."""
+    return _edge(x, "clock")
+
+
 def edge_metrics(x: str) -> str:
     return _edge(x, "metrics")
 
@@ -80,13 +85,18 @@ def cloud_model() -> str:
     return f"{PREFIX}/cloud/model"
 
 
+def alive_role(role: str) -> str:
+    """Liveliness tokens of every node of one role."""
+    return f"{PREFIX}/alive/{check_id(role, 'role')}/*"
+
+
 def alive(role: str, node_id: str) -> str:
     """Liveliness token key of one running node."""
     return f"{PREFIX}/alive/{check_id(role, 'role')}/{check_id(node_id, 'node id')}"
 
 
 def _parse(regex: re.Pattern[str], key: object, what: str) -> tuple[str, ...]:
-    match = regex.match(str(key))
+    match = regex.fullmatch(str(key))
     if match is None:
         raise ValueError(f"{str(key)!r} is not {what}")
     return match.groups()

@@ -177,6 +177,19 @@ class Threshold(_Wire):
     threshold: NonNeg | None
     model_version: Count
     discard_factor: Annotated[float, Field(ge=0, lt=1)]
+    trained_sim_time: NonNeg = 0.0  # sim seconds of experience the trainer's steps stand for (flow control)
+    train_steps: Count = 0
+
+
+class Clock(_Wire):
+    """VI → ET, about once a simulated second: how far the interactor's world has run, and its counters."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    kind: Literal["clock"] = "clock"
+    intersection: IntersectionId
+    sim_time: NonNeg
+    generated: Count
+    uploaded: Count
 
 
 class EdgeMetrics(_Wire):
@@ -198,6 +211,7 @@ class EdgeMetrics(_Wire):
     uploaded: Count
     discarded: Count
     bytes_sent: Count
+    model_version: Count = 0
 
 
 class RoundStart(_Wire):
@@ -231,8 +245,8 @@ class GlobalModel(_Wire):
     strategy: Annotated[str, Field(min_length=1)]
 
 
-Message = Experience | ExperienceBatch | EdgeModel | Threshold | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
+Message = Experience | ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
 MESSAGE_TYPES: dict[str, type[_Wire]] = {
     cls.model_fields["kind"].default: cls
-    for cls in (Experience, ExperienceBatch, EdgeModel, Threshold, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
+    for cls in (Experience, ExperienceBatch, EdgeModel, Threshold, Clock, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
 }

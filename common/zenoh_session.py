@@ -130,12 +130,16 @@ def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     return True
 
 
-def get_latest(session: zenoh.Session, key: str, *, timeout_s: float = 2.0, attempts: int = 5) -> bytes | None:
-    """The first reply payload of a get on ``key``, retried (a fresh queryable may not answer yet); None if none."""
-    for attempt in range(attempts):
-        for reply in session.get(key, timeout=timeout_s / attempts):
+def get_latest(session: zenoh.Session, key: str, *, timeout_s: float = 2.0, retry_s: float = 0.1) -> bytes | None:
+    """The first reply payload of a get on ``key``, retried until ``timeout_s`` (a fresh queryable may not
+    answer yet); None when nothing answered."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for reply in session.get(key, timeout=max(deadline - time.monotonic(), 0.01)):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
-            log.warning("get %s: error reply %s", key, reply.err.payload.to_bytes()[:200])
-        log.debug("get %s: no reply (attempt %d/%d)", key, attempt + 1, attempts)
-    return None
+            log.warning("get %s: error reply %r", key, reply.err.payload.to_bytes()[:200])
+        if time.monotonic() + retry_s >= deadline:
+            return None
+        log.debug("get %s: no reply yet, retrying", key)
+        time.sleep(retry_s)

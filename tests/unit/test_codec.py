@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 
 import msgpack
 import numpy as np
@@ -11,8 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.codec import CodecError, decode, encode, weights_to_wire, wire_to_arrays
+from common.codec import CodecError, RejectCounter, decode, encode, weights_to_wire, wire_to_arrays
 from common.messages import (
+    Clock,
     MESSAGE_TYPES, EdgeMetrics, EdgeModel, Experience, ExperienceBatch, GlobalModel, LocalUpdate,
     RoundStart, Threshold, WireWeights,
 )
@@ -54,6 +57,7 @@ def samples() -> list:
         RoundStart(round=0, weights=w, deadline_s=60.0, strategy="density", global_version=0),
         LocalUpdate(round=1, intersection="x2", weights=w, density=900.0, samples=4800, train_loss=0.01, steps=200),
         GlobalModel(round=1, version=2, weights=w, strategy="uniform"),
+        Clock(intersection="x1", sim_time=12.5, generated=300, uploaded=280),
     ]
 
 
@@ -119,9 +123,11 @@ def edited(msg, path: tuple, value) -> bytes:
     return pack(obj)
 
 
-def test_rejects_wrong_schema_version():
-    with pytest.raises(CodecError, match=r"unsupported schema_version 2 \(expected 1\)"):
-        decode(edited(experience(), ("schema_version",), 2), Experience)
+@pytest.mark.parametrize("version", [2, 0, True, 1.0, "1", None])
+def test_rejects_wrong_schema_version(version):
+    message = rf"experience: unsupported schema_version {re.escape(repr(version))} \(expected 1\)"
+    with pytest.raises(CodecError, match=message):
+        decode(edited(experience(), ("schema_version",), version), Experience)
 
 
 def test_rejects_unknown_and_unexpected_kind():
@@ -180,12 +186,16 @@ def test_rejects_non_finite_weights(bad):
         weights_to_wire({"w": np.array([bad])})
 
 
-@pytest.mark.parametrize("bad", [math.nan, math.inf, 1e39])  # 1e39 overflows float32
-def test_rejects_non_finite_state(bad):
-    state = np.zeros(24, "<f4").tobytes()[:-4] + np.array([bad], "<f4").tobytes() if bad != 1e39 else None
-    if state is not None:
-        with pytest.raises(CodecError, match="invalid experience: state: Value error, state contains NaN or inf"):
-            decode(edited(experience(), ("state",), state), Experience)
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_rejects_non_finite_state_on_the_wire(bad):
+    state = np.zeros(24, "<f4")
+    state[5] = bad
+    with pytest.raises(CodecError, match="invalid experience: state: Value error, state contains NaN or inf"):
+        decode(edited(experience(), ("state",), state.tobytes()), Experience)
+
+
+@pytest.mark.parametrize("bad", [math.nan, -math.inf, 1e39])  # 1e39 overflows float32
+def test_rejects_non_finite_state_at_construction(bad):
     with pytest.raises(ValueError, match="state contains NaN or inf"):
         experience(state=[0.0] * 23 + [bad])
 
@@ -216,3 +226,14 @@ def test_wire_to_arrays_checks_names_and_shapes():
 def test_encode_refuses_non_messages():
     with pytest.raises(CodecError, match="not a DUCF message"):
         encode({"kind": "experience"})
+
+
+def test_reject_counter_counts_and_logs_once(caplog):
+    counter = RejectCounter()
+    good = encode(experience())
+    with caplog.at_level(logging.WARNING, logger="common.codec"):
+        assert counter.decode(good, Experience, "experience") == experience()
+        assert counter.decode(b"junk", Experience, "experience") is None
+        assert counter.decode(encode(samples()[2]), Experience, "experience") is None
+    assert counter.counts == {"experience": 2}
+    assert len(caplog.records) == 1 and "dropped experience payload: payload is not valid msgpack" in caplog.text

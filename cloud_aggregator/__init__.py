@@ -1,0 +1,1 @@
+"""Cloud aggregator tier: weighting strategies, server step and round checkpoints."""

@@ -1,0 +1,27 @@
+"""`ducf aggregator`: the cloud aggregator daemon."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, run_daemon, setup_logging
+
+
+def aggregator(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    connect: ConnectOpt = None,
+    stats: Annotated[Optional[Path], typer.Option(help="write the round history here (JSON) at exit")] = None,
+    connect_timeout: Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")] = None,
+    log_json: LogJsonOpt = False,
+    log_level: LogLevelOpt = "INFO",
+) -> None:
+    """Run federated rounds over the live edge trainers and publish the global model."""
+    from cloud_aggregator.daemon import CloudAggregator
+
+    setup_logging(log_json, log_level)
+    cfg = daemon_config(config, set_, connect)
+    run_daemon("aggregator", cfg, lambda s, stop: CloudAggregator(cfg, s, stop), stats, connect_timeout)

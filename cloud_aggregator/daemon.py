@@ -1,0 +1,165 @@
+"""The cloud aggregator daemon: federated rounds with a deadline and a quorum, density-aware by default.
+
+Round r: publish RoundStart(r, global weights) → collect LocalUpdates from the live edge trainers →
+when all have arrived, or at the deadline with a quorum, aggregate with the configured strategy and the
+server step (DESIGN.md §4) → checkpoint → publish the GlobalModel. An update for another round is
+late: it is discarded and counted. After a restart it resumes at the round after its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from common import keys
+from common.codec import RejectCounter, encode, weights_to_wire, wire_to_arrays
+from common.config import DUCFConfig
+from common.messages import GlobalModel, LocalUpdate, RoundStart
+from common.policy import expected_shapes, make_policy, policy_arrays
+from common.runtime import StopFlag, event, wait_until
+from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
+from cloud_aggregator.strategies import FitResult, make_strategy
+
+log = logging.getLogger("ducf.aggregator")
+
+
+class QuorumError(RuntimeError):
+    """Rounds kept missing their quorum: too few edge trainers answered."""
+
+
+class CloudAggregator:
+    def __init__(self, cfg: DUCFConfig, session: zenoh.Session, stop: StopFlag):
+        self.cfg, self.session, self.stop = cfg, session, stop
+        fed = cfg.federation
+        self.strategy = make_strategy(fed.strategy)
+        self.shapes = expected_shapes(cfg.learning.hidden)
+        ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes)
+        if ckpt is None:
+            self.arrays = policy_arrays(make_policy(cfg.learning.seed, cfg.learning.hidden))
+            self.next_round, self.version = 0, 0
+        else:
+            self.arrays, self.next_round, self.version = ckpt.arrays, ckpt.round + 1, ckpt.version
+        self.resumed_from = None if ckpt is None else ckpt.round
+        self.rejects = RejectCounter(log)
+        self.alive_trainers: set[str] = set()
+        self.results: dict[str, FitResult] = {}
+        self.open_round: int | None = None
+        self.late = 0
+        self.history: list[dict] = []
+        self._lock = threading.Lock()
+        self._round_payload: bytes | None = None
+
+    # ------------------------------------------------------------------ wire inputs
+    def on_update(self, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(sample.payload.to_bytes(), LocalUpdate, "local_update")
+        if msg is None:
+            return
+        if keys.parse_cloud_update_key(sample.key_expr) != msg.intersection:
+            self.rejects.counts["update_key_mismatch"] += 1
+            return
+        try:
+            arrays = wire_to_arrays(msg.weights, self.shapes)
+        except ValueError as exc:
+            self.rejects.counts["local_update"] += 1
+            event(log, "update_rejected", logging.WARNING, intersection=msg.intersection, reason=str(exc))
+            return
+        with self._lock:
+            if msg.round != self.open_round:
+                self.late += 1
+                event(log, "late_update", logging.WARNING, intersection=msg.intersection, round=msg.round, open_round=self.open_round)
+                return
+            self.results[msg.intersection] = FitResult(msg.intersection, arrays, msg.density, msg.samples, msg.train_loss)
+        event(log, "update_received", round=msg.round, intersection=msg.intersection, samples=msg.samples, train_loss=msg.train_loss)
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        role, node = keys.parse_alive_key(sample.key_expr)
+        if role != keys.ROLE_ET:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive_trainers.add(node)
+            else:
+                self.alive_trainers.discard(node)
+
+    def on_query(self, query: zenoh.Query) -> None:
+        """Serves the newest global model on ducf/cloud/model and the open round on ducf/cloud/round."""
+        if str(query.key_expr) == keys.CLOUD_ROUND:
+            if self._round_payload is not None:
+                query.reply(keys.CLOUD_ROUND, self._round_payload)
+        else:
+            query.reply(keys.cloud_model(), encode(self.global_message(max(self.next_round - 1, 0))))
+
+    # ------------------------------------------------------------------ rounds
+    def run(self) -> None:
+        s, fed = self.session, self.cfg.federation
+        handles = [
+            s.declare_subscriber(keys.cloud_update_all(), self.on_update),
+            s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_ET), self.on_alive, history=True),
+            s.declare_queryable(keys.cloud_model(), self.on_query),
+            s.declare_queryable(keys.CLOUD_ROUND, self.on_query),
+        ]
+        token = s.liveliness().declare_token(keys.alive(keys.ROLE_CA, "cloud"))
+        event(log, "aggregator_started", strategy=self.strategy.name, rounds=fed.rounds,
+              resume_round=self.next_round, resumed_from_checkpoint=self.resumed_from)
+        try:
+            need = max(fed.expected_trainers, fed.quorum)
+            if self.next_round < fed.rounds and not wait_until(lambda: len(self.alive_trainers) >= need, 1e9, self.stop):
+                return
+            retries = 0
+            while self.next_round < fed.rounds and not self.stop:
+                if self.run_round(self.next_round):
+                    self.next_round += 1
+                    retries = 0
+                elif not self.stop:
+                    retries += 1
+                    if retries > fed.max_round_retries:
+                        raise QuorumError(f"round {self.next_round} missed its quorum of {fed.quorum} {retries} times")
+        finally:
+            token.undeclare()
+            for h in handles:
+                h.undeclare()
+
+    def run_round(self, r: int) -> bool:
+        fed = self.cfg.federation
+        with self._lock:
+            self.results, self.open_round = {}, r
+            expected = set(self.alive_trainers)
+        msg = RoundStart(round=r, weights=weights_to_wire(self.arrays), deadline_s=fed.round_deadline_s,
+                         strategy=self.strategy.name, global_version=self.version)
+        self._round_payload = encode(msg)
+        self.session.put(keys.CLOUD_ROUND, self._round_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        event(log, "round_started", round=r, trainers=sorted(expected), deadline_s=fed.round_deadline_s)
+        started = time.monotonic()
+        all_in = lambda: expected <= set(self.results) and len(self.results) >= fed.quorum  # noqa: E731
+        wait_until(all_in, fed.round_deadline_s, self.stop)
+        with self._lock:
+            results, self.open_round = list(self.results.values()), None
+        if self.stop:
+            return False
+        if len(results) < fed.quorum:
+            event(log, "quorum_missed", logging.WARNING, round=r, updates=len(results), quorum=fed.quorum)
+            return False
+        gammas = self.strategy.weights(results)
+        self.arrays = self.strategy.aggregate_fit(self.arrays, results, fed.server_lr)
+        self.version += 1
+        save_checkpoint(fed.checkpoint_dir, Checkpoint(round=r, arrays=self.arrays, strategy=self.strategy.name,
+                                                       version=self.version, extra={"late_updates": self.late}))
+        self.session.put(keys.cloud_model(), encode(self.global_message(r)), congestion_control=zenoh.CongestionControl.BLOCK)
+        record = {"round": r, "version": self.version, "updates": len(results),
+                  "intersections": [x.intersection for x in results], "gammas": [float(g) for g in gammas],
+                  "train_loss": {x.intersection: x.train_loss for x in results},
+                  "seconds": round(time.monotonic() - started, 3), "late_updates": self.late}
+        self.history.append(record)
+        event(log, "round_aggregated", **record)
+        return True
+
+    def global_message(self, r: int) -> GlobalModel:
+        return GlobalModel(round=r, version=self.version, weights=weights_to_wire(self.arrays), strategy=self.strategy.name)
+
+    def stats(self) -> dict:
+        return {"role": keys.ROLE_CA, "strategy": self.strategy.name, "next_round": self.next_round,
+                "version": self.version, "resumed_from": self.resumed_from, "late_updates": self.late,
+                "rounds": self.history, "rejected": dict(self.rejects.counts)}

@@ -1,0 +1,192 @@
+"""What every DUCF daemon shares: logging, stop signals, config from options and environment, exit codes.
+
+Logs are one line per event: ``event key=value …`` for people, or one JSON object per line with
+``--log-json`` for machines. Figures go in fields, never only in prose.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from common.config import ConfigError, DUCFConfig, load_config, split_override
+
+# Exit codes that mean something to an operator or a supervisor.
+EXIT_OK = 0
+EXIT_ERROR = 1  # an unexpected failure (a bug): the log has the traceback
+EXIT_USAGE = 2  # bad option or config value: fix the command line or the TOML file
+EXIT_NO_ROUTER = 3  # could not reach the Zenoh router in time
+EXIT_QUORUM = 4  # the aggregator could not gather a quorum of trainers
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", envvar="DUCF_CONFIG", help="TOML config file")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override a config value, e.g. learning.lr=5e-4")]
+ConnectOpt = Annotated[
+    Optional[list[str]], typer.Option("--connect", envvar="DUCF_CONNECT", help="router endpoint(s), e.g. tcp/127.0.0.1:7447")
+]
+LogJsonOpt = Annotated[bool, typer.Option("--log-json", help="one JSON object per log line")]
+LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING …")]
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"ts": round(record.created, 3), "level": record.levelname, "logger": record.name, "event": record.getMessage()}
+        out.update(getattr(record, "fields", {}))
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+class _TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        fields = getattr(record, "fields", {})
+        text = super().format(record)
+        if fields:
+            text += " " + " ".join(f"{k}={_fmt(v)}" for k, v in fields.items())
+        return text
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return json.dumps(value) if isinstance(value, (str, list, dict)) and (not isinstance(value, str) or " " in value) else str(value)
+
+
+def setup_logging(log_json: bool = False, level: str = "INFO") -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonFormatter() if log_json else _TextFormatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    try:
+        root.setLevel(level.upper())
+    except ValueError:
+        fail(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {level!r}")
+
+
+def event(logger: logging.Logger, name: str, level: int = logging.INFO, **fields: Any) -> None:
+    """Log one event with machine-parsable fields."""
+    logger.log(level, name, extra={"fields": fields})
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> None:
+    """A one-line error on stderr and a meaningful exit code; never a traceback for bad input."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def daemon_config(config: Path | None, sets: list[str] | None, connect: list[str] | None) -> DUCFConfig:
+    """Defaults ← TOML (--config or $DUCF_CONFIG) ← --set ← --connect/$DUCF_CONNECT; exits 2 when bad."""
+    overrides: dict[str, Any] = {}
+    try:
+        for item in sets or []:
+            key, value = split_override(item)
+            overrides[key] = value
+        endpoints = [e.strip() for c in (connect or []) for e in c.split(",") if e.strip()]
+        if endpoints:
+            overrides["zenoh.connect"] = endpoints
+        return load_config(config, overrides)
+    except ConfigError as exc:
+        fail(str(exc))
+
+
+def masked(cfg: DUCFConfig) -> dict[str, Any]:
+    """The resolved config for the start-up line, with key material paths masked."""
+    data = cfg.model_dump(mode="json")
+    for key in ("tls_key",):
+        if data["zenoh"].get(key):
+            data["zenoh"][key] = "***"
+    return data
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by code); daemons poll it between units of work."""
+
+    def __init__(self, install: bool = True) -> None:
+        self.event = threading.Event()
+        self.signal: str | None = None
+        if install and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.signal = signal.Signals(signum).name
+        self.event.set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        return self.event.wait(seconds)
+
+
+def write_json(path: Path | None, data: dict) -> None:
+    """Atomically write a JSON file (daemon stats at exit)."""
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def wait_until(predicate, timeout_s: float, stop: StopFlag | None = None, poll_s: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if (stop is not None and stop) or time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None) -> None:
+    """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats.
+
+    Exit codes: 0 done or stopped by a signal, 2 bad config, 3 no router in time, 4 no quorum, 1 a bug.
+    """
+    import zenoh
+
+    from common.zenoh_session import make_config
+
+    logger = logging.getLogger(f"ducf.{name}")
+    event(logger, "starting", daemon=name, config=masked(cfg))
+    stop = StopFlag()
+    try:
+        session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=connect_timeout_s))
+    except Exception as exc:  # zenoh raises a plain ZError when no router answers in time
+        event(logger, "no_router", logging.ERROR, endpoints=list(cfg.zenoh.connect), reason=str(exc))
+        raise typer.Exit(EXIT_NO_ROUTER) from None
+    code = EXIT_OK
+    daemon = None
+    try:
+        daemon = build(session, stop)
+        daemon.run()
+    except typer.Exit:
+        raise
+    except ValueError as exc:
+        event(logger, "bad_input", logging.ERROR, reason=str(exc))
+        code = EXIT_USAGE
+    except RuntimeError as exc:
+        event(logger, "gave_up", logging.ERROR, reason=str(exc))
+        code = EXIT_QUORUM if type(exc).__name__ == "QuorumError" else EXIT_ERROR
+    except Exception:
+        logger.exception("crashed")
+        code = EXIT_ERROR
+    finally:
+        if daemon is not None:
+            write_json(stats, daemon.stats())
+        session.close()
+        event(logger, "stopped", daemon=name, signal=stop.signal, exit_code=code)
+    if code:
+        raise typer.Exit(code)

@@ -1,0 +1,257 @@
+"""The edge trainer daemon: stores its intersection's experience, imitates the rule, joins FL rounds.
+
+Wiring only; the parts are pure: `store.ExperienceStore` (the persistent experience database),
+`trainer.ImitationTrainer` (Eq. 7) and `trainer.eq13_threshold` (Eq. 13).
+
+Pacing: the trainer takes ``learning.steps_per_sim_second`` gradient steps per simulated second of its
+vehicles' clock, so results do not depend on CPU speed. Steps are taken only inside a round; a round
+ends after ``federation.local_steps`` steps with a LocalUpdate to the aggregator. The simulated time its
+steps stand for (``trained_sim_time``) rides on every Threshold, and the vehicles hold back when they
+run too far ahead of it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from common import keys
+from common.codec import RejectCounter, encode, wire_to_arrays
+from common.config import DUCFConfig
+from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
+from common.policy import expected_shapes
+from common.runtime import StopFlag, event
+from common.zenoh_session import get_latest
+from edge_trainer.store import ExperienceStore
+from edge_trainer.trainer import ImitationTrainer, eq13_threshold
+
+log = logging.getLogger("ducf.trainer")
+STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
+
+
+class EdgeTrainer:
+    def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
+        if density <= 0:
+            raise ValueError(f"density must be > 0, got {density}")
+        self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
+        self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records)
+        self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
+        self.trainer.step = int(self.store.get_meta("train_steps", 0))
+        self.covered = float(self.store.get_meta("covered_sim_time", 0.0))  # sim seconds our steps stand for
+        self.version = int(self.store.get_meta("model_version", 0))
+        self.last_round = int(self.store.get_meta("last_round", -1))
+        self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
+        self.rejects = RejectCounter(log)
+        self.inbox: deque[Experience] = deque()
+        self.clock = 0.0
+        self.vehicle_counts = {"generated": 0, "uploaded": 0}
+        self.pending_round: RoundStart | None = None
+        self.round: RoundStart | None = None
+        self.round_steps = 0
+        self.round_losses: list[float] = []
+        self.threshold: float | None = None
+        self.received = 0
+        self.bytes_received = 0
+        self.updates_sent: list[dict] = []
+        self.forfeited_steps = 0
+        self.stored_at_exit = len(self.store)
+        self._model_payload = self._model_message()
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ wire inputs (Zenoh threads)
+    def on_experience(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        msg = self.rejects.decode(payload, Experience, "experience")
+        if msg is None:
+            return
+        if msg.intersection != self.x or keys.parse_experience_key(sample.key_expr)[1] != msg.vehicle_id:
+            self.rejects.counts["experience_key_mismatch"] += 1
+            return
+        self.bytes_received += len(payload)
+        self.inbox.append(msg)
+
+    def on_clock(self, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(sample.payload.to_bytes(), Clock, "clock")
+        if msg is not None and msg.intersection == self.x:
+            self.clock = msg.sim_time
+            self.vehicle_counts = {"generated": msg.generated, "uploaded": msg.uploaded}
+
+    def on_round(self, payload: bytes) -> None:
+        msg = self.rejects.decode(payload, RoundStart, "round_start")
+        if msg is None:
+            return
+        with self._lock:
+            # an idle trainer also redoes its last round: the aggregator re-runs a round it lost
+            fresh = msg.round > self.round.round if self.round is not None else msg.round >= self.last_round
+            if fresh:
+                self.pending_round = msg
+
+    def on_model_query(self, query: zenoh.Query) -> None:
+        query.reply(keys.edge_model(self.x), self._model_payload)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> None:
+        s, x = self.session, self.x
+        handles = [
+            s.declare_subscriber(keys.experience_all(x), self.on_experience),
+            s.declare_subscriber(keys.edge_clock(x), self.on_clock),
+            s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
+            s.declare_queryable(keys.edge_model(x), self.on_model_query),
+        ]
+        token = s.liveliness().declare_token(keys.alive(keys.ROLE_ET, x))
+        event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
+              train_steps=self.trainer.step, last_round=self.last_round)
+        current = get_latest(s, keys.CLOUD_ROUND, timeout_s=1.0)
+        if current is not None:
+            self.on_round(current)
+        self.publish_model()
+        self.publish_threshold()
+        try:
+            while not self.stop:
+                self.drain_inbox()
+                self.maybe_start_round()
+                if not self.train_chunk():
+                    self.stop.wait(0.005)
+        finally:
+            self.drain_inbox()
+            self.persist()
+            self.stored_at_exit = len(self.store)
+            token.undeclare()
+            for h in handles:
+                h.undeclare()
+            self.store.close()
+
+    def drain_inbox(self) -> None:
+        batch = []
+        while self.inbox:
+            batch.append(self.inbox.popleft())
+        if not batch:
+            return
+        self.store.add(
+            np.stack([m.state_array() for m in batch]),
+            np.array([m.rule_action for m in batch]),
+            np.array([m.sim_time for m in batch]),
+            [m.vehicle_id for m in batch],
+            np.array([np.nan if m.loss is None else m.loss for m in batch]),
+        )
+        self.received += len(batch)
+
+    def maybe_start_round(self) -> None:
+        with self._lock:
+            msg, self.pending_round = self.pending_round, None
+        if msg is None:
+            return
+        try:
+            self.trainer.load_arrays(wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden)))
+        except ValueError as exc:  # CodecError is a ValueError: a wrong-shaped or non-finite global model
+            self.rejects.counts["round_start"] += 1
+            event(log, "round_rejected", logging.WARNING, round=msg.round, reason=str(exc))
+            return
+        if self.round is not None:
+            event(log, "round_abandoned", logging.WARNING, round=self.round.round, steps=self.round_steps)
+        self.round, self.round_steps, self.round_losses = msg, 0, []
+        event(log, "round_started", round=msg.round, global_version=msg.global_version, stored=len(self.store))
+        self.publish_model()
+
+    def train_chunk(self) -> bool:
+        """Take the gradient steps the vehicles' clock allows; False when there was nothing to do."""
+        if self.round is None:
+            return False
+        rate = self.cfg.learning.steps_per_sim_second
+        budget = int((self.clock - self.covered) * rate + 1e-9)
+        todo = min(budget, self.cfg.federation.local_steps - self.round_steps, STEPS_PER_CHUNK)
+        if todo <= 0:
+            return False
+        batch = self.cfg.learning.batch_size
+        if len(self.store) < batch:  # too little experience yet: these steps are forfeited, time moves on
+            self.forfeited_steps += todo
+            self.covered += todo / rate
+            self.publish_threshold()
+            return True
+        for _ in range(todo):
+            states, actions = self.store.sample(self.rng, batch)
+            loss, per_sample = self.trainer.train_step(states, actions)
+            self.round_losses.append(loss)
+            # Eq. 13 from each training batch: the ⌊p·B⌋-th smallest loss (0-based)
+            self.threshold = eq13_threshold(per_sample, self.cfg.learning.discard_factor)
+        self.round_steps += todo
+        self.covered += todo / rate
+        if self.trainer.step % self.cfg.learning.publish_every < todo:
+            self.publish_model()
+        self.publish_threshold()
+        if self.round_steps >= self.cfg.federation.local_steps:
+            self.finish_round()
+        return True
+
+    def finish_round(self) -> None:
+        r = self.round
+        train_loss = float(np.mean(self.round_losses)) if self.round_losses else 0.0
+        msg = LocalUpdate(
+            round=r.round,
+            intersection=self.x,
+            weights=self._weights(),
+            density=self.density,
+            samples=len(self.store),
+            train_loss=train_loss,
+            steps=self.round_steps,
+        )
+        payload = encode(msg)
+        self.session.put(keys.cloud_update(self.x), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
+                  "train_steps_total": self.trainer.step, "bytes": len(payload)}
+        self.updates_sent.append(record)
+        event(log, "update_sent", intersection=self.x, **record)
+        self.last_round, self.round = r.round, None
+        self.persist()
+
+    # ------------------------------------------------------------------ outputs
+    def _weights(self):
+        from common.codec import weights_to_wire
+
+        return weights_to_wire(self.trainer.arrays())
+
+    def _model_message(self) -> bytes:
+        return encode(EdgeModel(intersection=self.x, version=self.version, weights=self._weights()))
+
+    def publish_model(self) -> None:
+        self.version += 1
+        self._model_payload = self._model_message()
+        self.session.put(keys.edge_model(self.x), self._model_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def publish_threshold(self) -> None:
+        msg = Threshold(
+            intersection=self.x,
+            threshold=self.threshold,
+            model_version=self.version,
+            discard_factor=self.cfg.learning.discard_factor,
+            trained_sim_time=self.covered,
+            train_steps=self.trainer.step,
+        )
+        self.session.put(keys.edge_threshold(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def persist(self) -> None:
+        for key, value in (("train_steps", self.trainer.step), ("covered_sim_time", self.covered),
+                           ("model_version", self.version), ("last_round", self.last_round)):
+            self.store.set_meta(key, value)
+
+    def stats(self) -> dict:
+        return {
+            "role": keys.ROLE_ET,
+            "intersection": self.x,
+            "density": self.density,
+            "received": self.received,
+            "bytes_received": self.bytes_received,
+            "stored": self.stored_at_exit,
+            "train_steps": self.trainer.step,
+            "forfeited_steps": self.forfeited_steps,
+            "model_version": self.version,
+            "last_round": self.last_round,
+            "updates": self.updates_sent,
+            "vehicle_counts": self.vehicle_counts,
+            "rejected": dict(self.rejects.counts),
+        }

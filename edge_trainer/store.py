@@ -1,0 +1,247 @@
+"""The edge trainer's experience database (DESIGN.md §1: it survives a restart).
+
+Every accepted experience is a row of one SQLite file in WAL mode, written one transaction per
+:meth:`ExperienceStore.add`, so a process that dies mid-run leaves a file that opens again with every
+committed record. Sampling never touches SQLite: an in-memory numpy mirror of states and actions,
+loaded on open, answers :meth:`ExperienceStore.sample`. Past ``max_records`` the oldest records go,
+from the file and the mirror alike.
+
+The mirror is a ring buffer that grows by doubling up to ``max_records``; logical index 0 is always the
+oldest record, so the same contents and the same generator give the same sample before and after a
+restart. One lock guards the connection and the mirror: a Zenoh callback thread may add while the
+training loop samples. One process owns a file (the mirror assumes nobody else writes it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sqlite3
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.messages import STATE_DIM
+
+log = logging.getLogger(__name__)
+_F32 = np.dtype("<f4")
+_STATE_BYTES = STATE_DIM * _F32.itemsize
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS experience (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    vehicle TEXT NOT NULL,
+    sim_time REAL NOT NULL,
+    state BLOB NOT NULL,
+    action REAL NOT NULL,
+    loss REAL
+);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+def _column(name: str, values: Any, n: int) -> np.ndarray:
+    """A finite float64 vector of length n, or ValueError naming the column."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} contain NaN or inf")
+    return array
+
+
+class ExperienceStore:
+    """Persistent, size-bounded store of (vehicle, sim time, state, rule action, selection loss)."""
+
+    def __init__(self, path: str | Path, max_records: int) -> None:
+        if max_records < 1:
+            raise ValueError(f"max_records must be at least 1, got {max_records}")
+        self.path = Path(path)
+        self.max_records = int(max_records)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        # isolation_level=None: autocommit, transactions are explicit (BEGIN … COMMIT) below.
+        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")  # in WAL mode: durable across a process crash
+        self._db.executescript(_SCHEMA)
+        self._states = np.empty((0, STATE_DIM), dtype=np.float32)
+        self._actions = np.empty(0, dtype=np.float32)
+        self._head = 0  # physical slot of the oldest record
+        self._n = 0
+        self._load()
+
+    # ------------------------------------------------------------------------------- open / close
+
+    def _load(self) -> None:
+        """Trim to the bound (it may have been lowered since) and fill the mirror from the file."""
+        with self._lock, self._transaction():
+            (count,) = self._db.execute("SELECT count(*) FROM experience").fetchone()
+            self._trim_db(count)
+            rows = self._db.execute("SELECT state, action FROM experience ORDER BY id").fetchall()
+        bad = sum(len(state) != _STATE_BYTES for state, _ in rows)
+        if bad:
+            raise ValueError(f"{self.path}: {bad} stored states are not {STATE_DIM} float32 values")
+        n = len(rows)
+        self._grow(n)
+        if n:
+            self._states[:n] = np.frombuffer(b"".join(r[0] for r in rows), dtype=_F32).reshape(n, STATE_DIM)
+            self._actions[:n] = [r[1] for r in rows]
+        self._n = n
+        log.info("experience store %s opened with %d records (%d ever added)", self.path, n, self.total_added)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> "ExperienceStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------ writing
+
+    def add(self, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray, vehicles: Sequence[str],
+            losses: np.ndarray | None = None) -> None:
+        """Store n experiences in one transaction; on any bad input raise ValueError and store nothing.
+
+        ``losses`` are the selection losses (π(s) − a)² the vehicles sent, NaN (or ``losses=None``) where
+        there was none (no model yet); they are kept for analysis, not used for sampling.
+        """
+        states = np.asarray(states, dtype=np.float32)
+        if states.ndim != 2 or states.shape[1] != STATE_DIM:
+            raise ValueError(f"states must have shape (n, {STATE_DIM}), got {states.shape}")
+        n = states.shape[0]
+        if not np.isfinite(states).all():
+            raise ValueError("states contain NaN or inf")
+        actions = _column("actions", actions, n)
+        sim_times = _column("sim_times", sim_times, n)
+        losses = np.full(n, np.nan) if losses is None else np.asarray(losses, dtype=np.float64)
+        if losses.shape != (n,):
+            raise ValueError(f"losses must have shape ({n},), got {losses.shape}")
+        if np.isinf(losses).any() or (losses < 0).any():
+            raise ValueError("losses must be non-negative and finite (NaN for none)")
+        vehicles = list(vehicles)
+        if len(vehicles) != n or not all(isinstance(v, str) for v in vehicles):
+            raise ValueError(f"vehicles must be {n} strings, got {len(vehicles)} items")
+        if n == 0:
+            return
+        blobs = np.ascontiguousarray(states, dtype=_F32)
+        rows = [(vehicles[i], float(sim_times[i]), blobs[i].tobytes(), float(actions[i]),
+                 None if math.isnan(losses[i]) else float(losses[i])) for i in range(n)]
+        with self._lock:
+            with self._transaction():
+                self._db.executemany(
+                    "INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES (?, ?, ?, ?, ?)", rows)
+                self._trim_db(self._n + n)  # the mirror's count is the table's: no count(*) scan per add
+            self._append_mirror(states, actions.astype(np.float32))
+
+    def _trim_db(self, count: int) -> None:
+        """Delete the oldest rows beyond max_records of ``count`` stored (inside the caller's transaction)."""
+        if count > self.max_records:
+            self._db.execute("DELETE FROM experience WHERE id IN (SELECT id FROM experience ORDER BY id LIMIT ?)",
+                             (count - self.max_records,))
+
+    def _transaction(self) -> "_Transaction":
+        return _Transaction(self._db)
+
+    # ------------------------------------------------------------------------------------- mirror
+
+    def _grow(self, needed: int) -> None:
+        """Capacity for ``needed`` records (contiguous from slot 0), doubling, at most max_records."""
+        capacity = len(self._actions)
+        if needed <= capacity:
+            return
+        new_capacity = min(self.max_records, max(needed, 2 * capacity, 1024))
+        states, actions = self._logical()
+        self._states = np.empty((new_capacity, STATE_DIM), dtype=np.float32)
+        self._actions = np.empty(new_capacity, dtype=np.float32)
+        self._states[: self._n], self._actions[: self._n] = states, actions
+        self._head = 0
+
+    def _append_mirror(self, states: np.ndarray, actions: np.ndarray) -> None:
+        states, actions = states[-self.max_records:], actions[-self.max_records:]
+        k = len(actions)
+        self._grow(min(self._n + k, self.max_records))
+        capacity = len(self._actions)
+        slots = (self._head + self._n + np.arange(k)) % capacity
+        self._states[slots], self._actions[slots] = states, actions
+        overflow = max(0, self._n + k - capacity)
+        self._head = (self._head + overflow) % capacity
+        self._n = min(self._n + k, capacity)
+
+    def _slots(self, logical: np.ndarray) -> np.ndarray:
+        return (self._head + logical) % max(len(self._actions), 1)
+
+    def _logical(self) -> tuple[np.ndarray, np.ndarray]:
+        slots = self._slots(np.arange(self._n))
+        return self._states[slots], self._actions[slots]
+
+    # ------------------------------------------------------------------------------------ reading
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def states(self) -> np.ndarray:
+        """A copy of the stored states, oldest first, shape (n, 24)."""
+        with self._lock:
+            return self._logical()[0]
+
+    @property
+    def actions(self) -> np.ndarray:
+        """A copy of the stored rule actions, oldest first, shape (n,)."""
+        with self._lock:
+            return self._logical()[1]
+
+    def sample(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        """A uniform batch with replacement: states (batch, 24) float32, actions (batch,) float32."""
+        if batch < 1:
+            raise ValueError(f"batch must be at least 1, got {batch}")
+        with self._lock:
+            if self._n == 0:
+                raise ValueError("cannot sample from an empty experience store")
+            slots = self._slots(rng.integers(0, self._n, size=batch))
+            return self._states[slots], self._actions[slots]
+
+    @property
+    def total_added(self) -> int:
+        """Experiences ever added, deleted ones included (AUTOINCREMENT's high-water mark, persisted)."""
+        with self._lock:
+            row = self._db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'experience'").fetchone()
+        return int(row[0]) if row else 0
+
+    # ------------------------------------------------------------------------------------- meta
+
+    def get_meta(self, key: str, default: Any = None) -> Any:
+        with self._lock:
+            row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if row is None else json.loads(row[0])
+
+    def set_meta(self, key: str, value: Any) -> None:
+        """Persist a small JSON value (e.g. the trainer's gradient-step counter); ValueError if not JSON."""
+        try:
+            text = json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"meta value for {key!r} is not JSON: {exc}") from None
+        with self._lock:
+            self._db.execute("INSERT INTO meta (key, value) VALUES (?, ?) "
+                             "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text))
+
+
+class _Transaction:
+    """BEGIN … COMMIT, or ROLLBACK when the block raises."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self._db = db
+
+    def __enter__(self) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self._db.execute("ROLLBACK" if exc_type else "COMMIT")

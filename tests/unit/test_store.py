@@ -1,0 +1,129 @@
+"""The experience store: survives a restart (and a crash), stays bounded, refuses bad input whole."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from edge_trainer.store import ExperienceStore
+
+
+def batch(n: int, start: int = 0) -> dict:
+    """n distinguishable experiences: state row i is filled with start + i, action = start + i."""
+    values = np.arange(start, start + n, dtype=np.float32)
+    return dict(states=np.repeat(values[:, None], 24, axis=1), actions=values, sim_times=values * 0.1,
+                vehicles=[f"v{i}" for i in range(start, start + n)],
+                losses=np.where(values % 2 == 0, np.nan, values))
+
+
+def test_reopen_has_same_contents(tmp_path):
+    path = tmp_path / "deep" / "dir" / "x.sqlite"
+    store = ExperienceStore(path, max_records=100)
+    store.add(**batch(5))
+    store.add(**batch(3, start=5))
+    store.set_meta("step", 1234)
+    states, actions = store.states, store.actions
+    sample = store.sample(np.random.default_rng(7), 16)
+    store.close()
+    del store
+    with ExperienceStore(path, max_records=100) as again:
+        assert len(again) == 8 and again.total_added == 8
+        np.testing.assert_array_equal(again.states, states)
+        np.testing.assert_array_equal(again.actions, actions)
+        assert again.get_meta("step") == 1234
+        for got, want in zip(again.sample(np.random.default_rng(7), 16), sample):
+            np.testing.assert_array_equal(got, want)
+
+
+def test_survives_a_process_that_dies_without_closing(tmp_path):
+    path = tmp_path / "x.sqlite"
+    script = textwrap.dedent(f"""
+        import os, numpy as np
+        from edge_trainer.store import ExperienceStore
+        s = ExperienceStore({str(path)!r}, max_records=50)
+        s.add(np.ones((4, 24), np.float32), np.ones(4), np.arange(4.0), ["a"] * 4, np.full(4, np.nan))
+        s.set_meta("step", 9)
+        os._exit(0)
+    """)
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
+    with ExperienceStore(path, max_records=50) as store:
+        assert len(store) == 4 and store.get_meta("step") == 9
+        np.testing.assert_array_equal(store.states, np.ones((4, 24), np.float32))
+
+
+def test_bound_drops_the_oldest(tmp_path):
+    path = tmp_path / "x.sqlite"
+    with ExperienceStore(path, max_records=10) as store:
+        for start in range(0, 25, 3):  # 27 records in adds of 3: the ring wraps unevenly
+            store.add(**batch(3, start=start))
+        assert len(store) == 10 and store.total_added == 27
+        np.testing.assert_array_equal(store.actions, np.arange(17, 27))
+        store.add(**batch(15, start=100))  # one add bigger than the bound
+        np.testing.assert_array_equal(store.actions, np.arange(105, 115))
+        assert store.total_added == 42
+        assert set(np.unique(store.sample(np.random.default_rng(0), 500)[1])) == set(range(105, 115))
+    with ExperienceStore(path, max_records=10) as again:
+        np.testing.assert_array_equal(again.actions, np.arange(105, 115))
+        np.testing.assert_array_equal(again.states[:, 0], np.arange(105, 115))
+    with ExperienceStore(path, max_records=4) as smaller:  # a lowered bound applies on open
+        np.testing.assert_array_equal(smaller.actions, np.arange(111, 115))
+
+
+def test_mirror_grows_then_wraps(tmp_path):
+    with ExperienceStore(tmp_path / "x.sqlite", max_records=3000) as store:
+        for start in range(0, 7000, 700):  # capacity 1024 → 2048 → 3000, then the ring wraps
+            store.add(**batch(700, start=start))
+            n = min(start + 700, 3000)
+            np.testing.assert_array_equal(store.actions, np.arange(start + 700 - n, start + 700))
+        np.testing.assert_array_equal(store.states[:, 5], np.arange(4000, 7000))
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(states=np.zeros((3, 23), np.float32)), "states must have shape"),
+    (dict(states=np.zeros(24, np.float32)), "states must have shape"),
+    (dict(states=np.where(np.eye(3, 24) > 0, np.nan, 0).astype(np.float32)), "states contain NaN"),
+    (dict(actions=np.array([0.0, np.nan, 1.0])), "actions contain NaN"),
+    (dict(actions=np.zeros(2)), r"actions must have shape \(3,\)"),
+    (dict(sim_times=np.array([0.0, np.inf, 1.0])), "sim_times contain NaN or inf"),
+    (dict(vehicles=["a", "b"]), "vehicles must be 3 strings"),
+    (dict(losses=np.array([0.0, -1.0, 1.0])), "losses must be non-negative"),
+    (dict(losses=np.array([0.0, np.inf, 1.0])), "losses must be non-negative"),
+])
+def test_rejects_bad_input_and_stores_nothing(tmp_path, change, message):
+    with ExperienceStore(tmp_path / "x.sqlite", max_records=10) as store:
+        store.add(**batch(2))
+        with pytest.raises(ValueError, match=message):
+            store.add(**{**batch(3, start=10), **change})
+        assert len(store) == 2 and store.total_added == 2
+    with ExperienceStore(tmp_path / "x.sqlite", max_records=10) as again:
+        np.testing.assert_array_equal(again.actions, [0, 1])
+
+
+def test_sample_shapes_and_empty(tmp_path):
+    with ExperienceStore(tmp_path / "x.sqlite", max_records=10) as store:
+        with pytest.raises(ValueError, match="empty"):
+            store.sample(np.random.default_rng(0), 4)
+        store.add(**batch(3))
+        states, actions = store.sample(np.random.default_rng(0), 48)
+        assert states.shape == (48, 24) and states.dtype == np.float32
+        assert actions.shape == (48,) and actions.dtype == np.float32
+        np.testing.assert_array_equal(states[:, 0], actions)  # rows stay paired
+        store.add(np.empty((0, 24)), [], [], [])  # an empty add is a no-op
+        assert len(store) == 3
+
+
+def test_meta_persists_and_rejects_non_json(tmp_path):
+    path = tmp_path / "x.sqlite"
+    with ExperienceStore(path, max_records=10) as store:
+        assert store.get_meta("step") is None and store.get_meta("step", 0) == 0
+        store.set_meta("step", 1)
+        store.set_meta("step", 2)
+        store.set_meta("info", {"round": 3, "ids": ["a", "b"]})
+        with pytest.raises(ValueError, match="not JSON"):
+            store.set_meta("bad", float("nan"))
+    with ExperienceStore(path, max_records=10) as again:
+        assert again.get_meta("step") == 2 and again.get_meta("info") == {"round": 3, "ids": ["a", "b"]}
