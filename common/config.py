@@ -114,21 +114,23 @@ class VehicleParams(_Section):
     """The vehicle interactor daemon."""
 
     mode: Literal["rule", "model", "model+rule"] = Field("rule", description="driving mode (the rule drives while training)")
-    episode_seconds: float = Field(30.0, gt=0, description="simulated seconds per episode (metrics are published per episode)")
+    episode_seconds: float | None = Field(
+        None, gt=0, description="simulated seconds per episode, metrics published after each (default: one round's worth)"
+    )
     episodes: int = Field(0, ge=0, description="episodes to run; 0 runs until stopped")
     realtime: bool = Field(False, description="step at 10 Hz wall clock instead of as fast as possible")
     seed: int = 1
 
 
 class FederationParams(_Section):
-    rounds: int = Field(5, ge=1)
+    rounds: int = Field(10, ge=1)
     strategy: Literal["density", "uniform", "samples"] = "density"
     server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (DESIGN.md §4)")
     round_deadline_s: float = Field(60.0, gt=0)
     quorum: int = Field(1, ge=1, description="fewest updates a round may be aggregated from at its deadline")
     expected_trainers: int = Field(0, ge=0, description="trainers to wait for before round 0 (0: the quorum)")
     max_round_retries: int = Field(3, ge=0, description="rounds re-run after a missed quorum before giving up")
-    local_steps: int = Field(200, ge=1, description="gradient steps an edge trainer takes per round")
+    local_steps: int = Field(600, ge=1, description="gradient steps an edge trainer takes per round (10 × 600 = the paper's 6000)")
     checkpoint_dir: str = "runs/aggregator"
 
 
@@ -148,6 +150,8 @@ class ZenohParams(_Section):
 
 
 class DUCFConfig(_Section):
+    """Everything, by section; `episode_seconds` defaults to the simulated time one round trains on."""
+
     world: WorldParams = WorldParams()
     rule: RuleParams = RuleParams()
     state: StateParams = StateParams()
@@ -156,6 +160,12 @@ class DUCFConfig(_Section):
     federation: FederationParams = FederationParams()
     store: StoreParams = StoreParams()
     zenoh: ZenohParams = ZenohParams()
+
+    @property
+    def episode_seconds(self) -> float:
+        if self.vehicle.episode_seconds is not None:
+            return self.vehicle.episode_seconds
+        return self.federation.local_steps / self.learning.steps_per_sim_second
 
 
 def _parse_value(text: str) -> Any:

@@ -71,7 +71,7 @@ def setup_logging(log_json: bool = False, level: str = "INFO") -> None:
         fail(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {level!r}")
 
 
-def event(logger: logging.Logger, name: str, level: int = logging.INFO, **fields: Any) -> None:
+def event(logger: logging.Logger, name: str, level: int = logging.INFO, /, **fields: Any) -> None:
     """Log one event with machine-parsable fields."""
     logger.log(level, name, extra={"fields": fields})
 

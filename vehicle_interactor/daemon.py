@@ -123,10 +123,11 @@ class VehicleInteractor:
         vc, dt = self.cfg.vehicle, self.cfg.world.dt
         world = World(self.cfg, [self.density], seed=[vc.seed * 100_003 + episode])
         start = time.monotonic()
-        steps = int(round(vc.episode_seconds / dt))
+        steps = int(round(self.cfg.episode_seconds / dt))
         for i in range(steps):
             if not self.wait_for_trainer():
-                break
+                event(log, "episode_cut", episode=episode, sim_time=round(world.time, 2))
+                return  # a cut-short episode has no comparable metrics
             with self._lock:
                 policy, version, threshold = self.policy, self.model_version, self.threshold
             model = policy if vc.mode != "rule" else None
@@ -154,11 +155,13 @@ class VehicleInteractor:
         lead = self.cfg.learning.max_lead_s
         if lead <= 0:
             return not self.stop
-        announced = False
+        waited = 0
         while self.sim_clock > self.trained_sim_time + lead:
-            if not announced:
-                event(log, "waiting_for_trainer", logging.DEBUG, sim_clock=round(self.sim_clock, 2), trained=round(self.trained_sim_time, 2))
-                announced = True
+            if waited % 100 == 0:  # every 0.5 s: re-announce our clock (a trainer that joined late missed it)
+                self.publish_clock()
+                if waited:
+                    event(log, "waiting_for_trainer", logging.DEBUG, sim_clock=round(self.sim_clock, 2), trained=round(self.trained_sim_time, 2))
+            waited += 1
             if self.stop.wait(0.005):
                 return False
         return not self.stop

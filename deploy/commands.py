@@ -1,0 +1,181 @@
+"""`ducf up`, `ducf router` and `ducf status`: the deployment-side commands."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, event, fail, setup_logging
+
+log = logging.getLogger("ducf.deploy")
+
+
+def parse_intersections(text: str) -> list[tuple[str, float]]:
+    """'A=300,B=900' → [('A', 300.0), ('B', 900.0)]."""
+    from common.keys import check_id
+
+    out = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, _, density = item.partition("=")
+        try:
+            out.append((check_id(name.strip(), "intersection id"), float(density)))
+        except ValueError as exc:
+            fail(f"--intersections item {item!r}: {exc}")
+        if not out[-1][1] > 0:
+            fail(f"--intersections item {item!r}: density must be > 0")
+    if not out or len({x for x, _ in out}) != len(out):
+        fail("--intersections needs one or more distinct NAME=DENSITY items")
+    return out
+
+
+def up(
+    intersections: Annotated[str, typer.Option(help="NAME=DENSITY,… (veh/lane/hour)")] = "A=300,B=900,C=1500,D=2100",
+    rounds: Annotated[Optional[int], typer.Option(help="federated rounds (federation.rounds)")] = None,
+    out: Annotated[Path, typer.Option(help="run directory: logs, stats, stores, checkpoints, summary.json")] = Path("runs/up"),
+    resume: Annotated[bool, typer.Option(help="keep the stores and checkpoints already in --out")] = False,
+    port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (default: a free one)")] = None,
+    evaluate_seconds: Annotated[float, typer.Option(help="simulated seconds per density to evaluate the final model (0: skip)")] = 120.0,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_json: LogJsonOpt = False,
+    log_level: LogLevelOpt = "INFO",
+) -> None:
+    """Start an embedded router, the aggregator and every intersection's trainer and vehicles; train; summarize."""
+    from deploy.launcher import run_up
+
+    setup_logging(log_json, log_level)
+    sets = list(set_ or []) + ([f"federation.rounds={rounds}"] if rounds is not None else [])
+    daemon_config(config, sets, None)  # validate before anything starts
+    summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True)
+    print_summary(summary, out)
+    if summary["exit_codes"].get("aggregator"):
+        raise typer.Exit(summary["exit_codes"]["aggregator"])
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 150)
+    t = Table(title=f"ducf up: {len(summary['rounds'])} rounds, {summary['strategy']}, p={summary['discard_factor']}, {summary['wall_s']} s")
+    for col in ("intersection", "density", "generated", "uploaded", "saving", "stored", "loss first→last", "collided", "v_mean", "disc/step"):
+        t.add_column(col, justify="right")
+    for x, s in summary["intersections"].items():
+        losses = s["train_loss"]
+        last = s["driving"][-1] if s["driving"] else {}
+        t.add_row(x, f"{s['density']:g}", str(s["generated"]), str(s["uploaded"]), f"{s['communication_saving']:.2%}", str(s["stored"]),
+                  f"{losses[0][1]:.4f}→{losses[-1][1]:.4f}" if losses else "-", str(sum(r["collided"] for r in s["driving"])),
+                  f"{last.get('mean_velocity', 0):.2f}", f"{last.get('discomfort_per_step', 0):.2f}")
+    console.print(t)
+    links = Table(title="traffic per link (seen by the router)")
+    for col in ("link", "messages", "bytes"):
+        links.add_column(col, justify="right")
+    for link, v in summary["links"].items():
+        links.add_row(link, str(v["messages"]), str(v["bytes"]))
+    console.print(links)
+    if "evaluation" in summary:
+        ev = Table(title="final global model, evaluated")
+        for col in ("density", "mode", "vehicles", "collided", "v_mean", "disc/step", "disc_sum"):
+            ev.add_column(col, justify="right")
+        for r in summary["evaluation"]:
+            ev.add_row(f"{r['density']:g}", r["mode"], str(r["vehicles"]), str(r["collided"]), f"{r['mean_velocity']:.2f}",
+                       f"{r['discomfort_per_step']:.2f}", f"{r['discomfort_sum']:.1f}")
+        console.print(ev)
+    console.print(f"summary: {out / 'summary.json'}")
+
+
+def router(
+    listen: Annotated[Optional[list[str]], typer.Option(help="endpoint(s) to listen on")] = None,
+    zenoh_config: Annotated[Optional[Path], typer.Option(help="a zenohd-style JSON5 config file")] = None,
+    log_json: LogJsonOpt = False,
+    log_level: LogLevelOpt = "INFO",
+) -> None:
+    """A stand-alone Zenoh router (a Python session in router mode), until SIGINT/SIGTERM."""
+    import zenoh
+
+    from common.runtime import StopFlag
+    from common.zenoh_session import router_config
+
+    setup_logging(log_json, log_level)
+    endpoints = list(listen or ["tcp/127.0.0.1:7447"])
+    if zenoh_config is not None:
+        try:
+            conf = zenoh.Config.from_file(str(zenoh_config))
+        except Exception as exc:
+            fail(f"cannot read --zenoh-config {zenoh_config}: {exc}")
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    else:
+        conf = router_config(endpoints)
+    stop = StopFlag()
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:
+        fail(f"router could not start on {endpoints}: {exc}", code=3)
+    event(log, "router_started", listen=endpoints, config=str(zenoh_config) if zenoh_config else None)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+        event(log, "router_stopped", signal=stop.signal)
+
+
+def status(
+    connect: ConnectOpt = None,
+    timeout: Annotated[float, typer.Option(help="seconds to wait for the router and for replies")] = 3.0,
+    expect: Annotated[Optional[list[str]], typer.Option(help="ROLE/ID that must be alive (exit 1 if not)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """List the live DUCF nodes (liveliness) with role, intersection, model version and round."""
+    import zenoh
+
+    from common import keys
+    from common.codec import decode
+    from common.messages import EdgeModel, GlobalModel
+    from common.zenoh_session import get_latest, make_config
+
+    setup_logging(False, "WARNING")
+    cfg = daemon_config(config, set_, connect)
+    try:
+        session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=timeout))
+    except Exception as exc:
+        fail(f"no router at {list(cfg.zenoh.connect)}: {exc}", code=3)
+    with session:
+        nodes = []
+        for reply in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout):
+            if reply.ok is not None:
+                nodes.append(keys.parse_alive_key(reply.ok.key_expr))
+        rows = []
+        for role, node in sorted(set(nodes)):
+            row = {"role": role, "id": node, "intersection": node if role in (keys.ROLE_VI, keys.ROLE_ET) else None,
+                   "model_version": None, "round": None}
+            key = keys.cloud_model() if role == keys.ROLE_CA else keys.edge_model(node) if role == keys.ROLE_ET else None
+            payload = get_latest(session, key, timeout_s=min(timeout, 1.0)) if key else None
+            if payload is not None:
+                try:
+                    msg = decode(payload, (GlobalModel, EdgeModel))
+                    row["model_version"] = msg.version
+                    row["round"] = getattr(msg, "round", None)
+                except ValueError:
+                    pass
+            rows.append(row)
+    if as_json:
+        typer.echo(json.dumps(rows))
+    else:
+        for r in rows:
+            typer.echo(f"{r['role']:<11} {r['id']:<8} model_version={r['model_version']} round={r['round']}")
+        if not rows:
+            typer.echo("no live DUCF nodes")
+    missing = [e for e in expect or [] if tuple(e.split("/", 1)) not in {(r["role"], r["id"]) for r in rows}]
+    if missing:
+        typer.echo(f"not alive: {', '.join(missing)}", err=True)
+        raise typer.Exit(1)

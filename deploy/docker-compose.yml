@@ -1,0 +1,167 @@
+# DUCF on one Docker host: a Zenoh router, the cloud aggregator, and four intersections A–D at
+# 300 / 900 / 1500 / 2100 veh/lane/hour, each with its edge trainer and its vehicle interactor.
+#
+#   docker compose -f deploy/docker-compose.yml up -d --build
+#   docker compose -f deploy/docker-compose.yml ps                 # health of every service
+#   docker compose -f deploy/docker-compose.yml logs -f aggregator # one JSON object per log line
+#   ducf status --connect tcp/127.0.0.1:7447                       # from the host (loopback only)
+#
+# Secured variant (mutual TLS, access control by certificate common name):
+#   deploy/make_certs.sh                                           # once: CA + certs in deploy/certs/
+#   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.secure.yml up -d --build
+#
+# Configuration. Every DUCF service reads the TOML file DUCF_CONFIG=/config/ducf.toml, mounted from
+# deploy/ducf.toml (or from the file named by $DUCF_TOML), and connects to DUCF_CONNECT. What
+# differs per service (intersection, density, where its state lives) is on its command line;
+# `--set section.key=value` there wins over the TOML file.
+# State. Each trainer's experience store (store.path) is on its own named volume, the aggregator's
+# checkpoints (federation.checkpoint_dir) on another: `docker compose down` keeps them, and a
+# restarted service resumes from them; `down -v` deletes them.
+# Start order does not matter: every daemon waits for the router and retries.
+
+name: ducf
+
+x-ducf: &ducf
+  image: ducf:local
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+  restart: unless-stopped
+  init: true
+  # SIGTERM first: trainers write their store and the aggregator its checkpoint before they exit.
+  stop_grace_period: 30s
+  environment:
+    DUCF_CONNECT: tcp/zenohd:7447
+    DUCF_CONFIG: /config/ducf.toml
+  depends_on:
+    zenohd:
+      condition: service_started
+
+# `ducf status --expect ROLE/ID` exits 0 when that node's liveliness token is present.
+x-healthcheck: &healthcheck
+  interval: 30s
+  timeout: 20s
+  retries: 3
+  start_period: 60s
+
+services:
+  zenohd:
+    image: eclipse/zenoh:1.10.2   # the eclipse-zenoh Python package's version
+    restart: unless-stopped
+    command: ["-c", "/etc/zenoh/zenohd.json5"]
+    environment:
+      RUST_LOG: info
+    volumes:
+      - ./zenohd.json5:/etc/zenoh/zenohd.json5:ro
+    ports:
+      - "127.0.0.1:7447:7447"      # for `ducf status` and tools on the host only
+    healthcheck:
+      # The router image has no Python: a TCP connect with busybox nc.
+      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 5s
+
+  aggregator:
+    <<: *ducf
+    command: ["ducf", "aggregator", "--log-json",
+              "--set", "federation.checkpoint_dir=/data/checkpoints",
+              "--set", "federation.expected_trainers=4"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - checkpoints:/data/checkpoints
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "aggregator/cloud", "--timeout", "5"]
+
+  # ---- intersection A: 300 veh/lane/hour
+  trainer-A:
+    <<: *ducf
+    command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
+              "--set", "store.path=/data/experience/store.sqlite"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - experience-A:/data/experience
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/A", "--timeout", "5"]
+
+  vehicle-A:
+    <<: *ducf
+    command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/A", "--timeout", "5"]
+
+  # ---- intersection B: 900 veh/lane/hour
+  trainer-B:
+    <<: *ducf
+    command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
+              "--set", "store.path=/data/experience/store.sqlite"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - experience-B:/data/experience
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/B", "--timeout", "5"]
+
+  vehicle-B:
+    <<: *ducf
+    command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/B", "--timeout", "5"]
+
+  # ---- intersection C: 1500 veh/lane/hour
+  trainer-C:
+    <<: *ducf
+    command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
+              "--set", "store.path=/data/experience/store.sqlite"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - experience-C:/data/experience
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/C", "--timeout", "5"]
+
+  vehicle-C:
+    <<: *ducf
+    command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/C", "--timeout", "5"]
+
+  # ---- intersection D: 2100 veh/lane/hour
+  trainer-D:
+    <<: *ducf
+    command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
+              "--set", "store.path=/data/experience/store.sqlite"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - experience-D:/data/experience
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/D", "--timeout", "5"]
+
+  vehicle-D:
+    <<: *ducf
+    command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json"]
+    volumes:
+      - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/D", "--timeout", "5"]
+
+volumes:
+  checkpoints:
+  experience-A:
+  experience-B:
+  experience-C:
+  experience-D:

@@ -1,0 +1,117 @@
+"""All tiers as real processes over a real Zenoh router on 127.0.0.1 (random free ports)."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from deploy.launcher import Processes, TrafficWatcher, run_up
+from tests.integration.harness import FAST, arrays, log_events, wait_for
+
+pytestmark = pytest.mark.integration
+ETA = 0.9  # federation.server_lr default
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One short federated training: 2 intersections, 4 rounds, p = 0.2, every payload captured."""
+    out = tmp_path_factory.mktemp("up")
+    watcher = TrafficWatcher(keep_payloads=True)
+    summary = run_up(
+        [("A", 600.0), ("B", 1800.0)], out, [*FAST, "federation.rounds=4", "learning.discard_factor=0.2"],
+        evaluate_seconds=0, progress=False, watcher=watcher,
+    )
+    return summary, watcher, out
+
+
+def test_every_tier_saw_the_others_traffic(run):
+    summary, watcher, _ = run
+    assert summary["exit_codes"] == {"vehicle-A": 0, "vehicle-B": 0, "trainer-A": 0, "trainer-B": 0, "aggregator": 0}
+    for link in ("VI->ET", "ET->VI", "ET->CA", "CA->ET"):
+        assert summary["links"][link]["messages"] > 0 and summary["links"][link]["bytes"] > 0, link
+    assert len(summary["rounds"]) == 4 and [r["round"] for r in summary["rounds"]] == [0, 1, 2, 3]
+    for x in ("A", "B"):
+        s = summary["intersections"][x]
+        assert s["received_by_trainer"] > 0 and s["train_steps"] == 4 * 60
+        assert len(s["train_loss"]) == 4
+
+
+def test_trainers_loss_falls(run):
+    summary, _, _ = run
+    for x, s in summary["intersections"].items():
+        losses = [loss for _, loss in s["train_loss"]]
+        assert losses[-1] < 0.5 * losses[0], (x, losses)
+
+
+def test_global_model_changes_each_round_and_is_the_density_weighted_combination(run):
+    _, watcher, _ = run
+    globals_ = {g.round: arrays(g.weights) for g in watcher.global_models}
+    starts = {r.round: arrays(r.weights) for r in watcher.round_starts}  # the last RoundStart per round wins
+    assert sorted(globals_) == [0, 1, 2, 3]
+    for r in range(4):
+        updates = {u.intersection: u for u in watcher.updates if u.round == r}
+        assert set(updates) == {"A", "B"}
+        densities = np.array([updates[x].density for x in ("A", "B")])
+        gamma = densities / densities.sum()  # density-aware: 600:1800 = 1:3
+        assert np.allclose(gamma, [0.25, 0.75])
+        previous = starts[r]
+        for name, w in previous.items():
+            mix = sum(g * arrays(updates[x].weights)[name].astype(np.float64) for g, x in zip(gamma, ("A", "B")))
+            expected = w + ETA * (mix - w)
+            assert np.allclose(globals_[r][name], expected, atol=1e-6), (r, name)
+        if r:
+            assert any(not np.allclose(globals_[r][n], globals_[r - 1][n]) for n in previous), r
+            assert all(np.array_equal(starts[r][n], globals_[r - 1][n]) for n in previous)  # round r starts from r−1
+
+
+def test_loss_aware_selection_uploads_fewer_and_both_ends_agree(run):
+    summary, watcher, out = run
+    experience_msgs = 0
+    for x, s in summary["intersections"].items():
+        assert 0 < s["uploaded"] < s["generated"], x
+        assert s["discarded"] == s["generated"] - s["uploaded"]
+        assert s["received_by_trainer"] == s["uploaded"], x  # nothing lost between the two ends
+        with sqlite3.connect(out / "experience" / f"{x}.sqlite") as db:
+            assert db.execute("SELECT COUNT(*) FROM experience").fetchone()[0] == s["uploaded"]
+        experience_msgs += s["uploaded"]
+    assert watcher.by_kind["experience"][0] == experience_msgs  # and the router saw exactly those
+
+
+def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregator_resumes(tmp_path):
+    from common.zenoh_session import embedded_router, free_tcp_port
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sets = [*FAST, "federation.rounds=5", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
+    watcher = TrafficWatcher(keep_payloads=True)
+    with embedded_router([endpoint]) as router:
+        sub = router.declare_subscriber("ducf/**", watcher)
+        procs = Processes(tmp_path, endpoint, sets, None)
+        try:
+            procs.start("aggregator", "aggregator")
+            procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1500")
+            procs.start("vehicle-A", "vehicle", "--intersection", "A", "--density", "1500")
+            wait_for(lambda: len(watcher.global_models) >= 1, 90, "round 0 to be aggregated")
+
+            assert procs.stop("trainer-A") == 0
+            stored = procs.read_stats("trainer-A")["stored"]
+            assert stored > 0
+            procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1500")
+            log = tmp_path / "logs" / "trainer-A.log"
+            wait_for(lambda: len(log_events(log, "trainer_started")) == 2, 60, "the trainer to restart")
+            assert int(log_events(log, "trainer_started")[1]["stored"]) == stored
+
+            wait_for(lambda: len(watcher.global_models) >= 2, 90, "round 1 to be aggregated")
+            assert procs.stop("aggregator") == 0
+            last = max(g.round for g in watcher.global_models)
+            procs.start("aggregator", "aggregator")
+            wait_for(lambda: procs.tiers["aggregator"].process.poll() is not None, 180, "the resumed aggregator to finish")
+            assert procs.tiers["aggregator"].process.returncode == 0
+            started = log_events(tmp_path / "logs" / "aggregator.log", "aggregator_started")
+            assert int(started[1]["resume_round"]) == last + 1
+            resumed = [r.round for r in watcher.round_starts][-(5 - last - 1):]
+            assert resumed[0] == last + 1 and sorted({g.round for g in watcher.global_models}) == [0, 1, 2, 3, 4]
+        finally:
+            procs.stop_all()
+            sub.undeclare()
