@@ -62,7 +62,7 @@ def run_ducf(density: float, duration_s: float, seed: int, batch: int = 1) -> di
     before = world.vehicle_steps
     t0 = time.perf_counter()
     for _ in range(steps):
-        step(mode="rule")
+        step(mode="rule", want_experience=True)  # the full step: the state of every vehicle too
     wall = time.perf_counter() - t0
     return {"vehicle_steps": int(world.vehicle_steps - before), "wall_s": wall, "steps": steps}
 
@@ -143,7 +143,7 @@ def profile_ducf(duration: float, seed: int, density: float = 2100.0, batch: int
     profiler = cProfile.Profile()
     profiler.enable()
     for _ in range(steps):
-        world.step(mode="rule")
+        world.step(mode="rule", want_experience=True)
     profiler.disable()
     out = io.StringIO()
     pstats.Stats(profiler, stream=out).sort_stats("cumulative").print_stats(top)

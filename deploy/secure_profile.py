@@ -97,7 +97,8 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
     grants: dict[str, Grant] = {
         CN_AGGREGATOR: Grant(
             publish=(keys.CLOUD_ROUND, keys.cloud_model()),
-            subscribe=(keys.cloud_update_all(), keys.edge_metrics_all()),
+            # its own round and model too: a standby aggregator or a tool holding its key may follow them
+            subscribe=(keys.cloud_update_all(), keys.edge_metrics_all(), keys.CLOUD_ROUND, keys.cloud_model()),
             serve=(keys.CLOUD_ROUND, keys.cloud_model()),
             tokens=(f"{keys.PREFIX}/alive/{keys.ROLE_CA}/*",),  # whatever id it runs under
         ),

@@ -92,29 +92,29 @@ class Clients:
 
 
 class Inbox:
-    """A subscriber's samples as (key, payload); keep the object: it holds the subscriber."""
+    """Every sample a subscriber got, as (key, payload); keep the object: it holds the subscriber."""
 
     def __init__(self, session: zenoh.Session, key_expr: str):
         self.q: queue.Queue = queue.Queue()
+        self.seen: list[tuple[str, bytes]] = []
         self.sub = session.declare_subscriber(key_expr, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
 
-    def wait_for(self, item: tuple[str, bytes], timeout_s: float = ARRIVE_S) -> list[tuple[str, bytes]]:
-        """Samples up to and including ``item``; fails if it has not come within ``timeout_s``."""
-        seen, deadline = [], time.monotonic() + timeout_s
-        while item not in seen:
+    def wait_for(self, item: tuple[str, bytes], timeout_s: float = ARRIVE_S) -> None:
+        """Fail unless ``item`` has arrived within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while item not in self.seen:
             left = deadline - time.monotonic()
-            assert left > 0, f"{item} did not arrive within {timeout_s} s; got {seen}"
+            assert left > 0, f"{item} did not arrive within {timeout_s} s; got {self.seen}"
             try:
-                seen.append(self.q.get(timeout=left))
+                self.seen.append(self.q.get(timeout=left))
             except queue.Empty:
                 continue
-        return seen
 
-    def drain(self) -> list[tuple[str, bytes]]:
-        out = []
+    def payloads(self) -> list[bytes]:
+        """Every payload so far."""
         while not self.q.empty():
-            out.append(self.q.get_nowait())
-        return out
+            self.seen.append(self.q.get_nowait())
+        return [payload for _, payload in self.seen]
 
 
 def put_when_matched(session: zenoh.Session, key: str, payload: bytes) -> None:
@@ -130,7 +130,8 @@ def test_trainer_receives_experience_of_its_vehicles(router, certs):
         trainer, vehicle = c.open(trainer_cn("A")), c.open(vehicle_cn("A"))
         inbox = Inbox(trainer, keys.experience_all("A"))
         put_when_matched(vehicle, key, b"experience-7")
-        assert inbox.wait_for((key, b"experience-7"))[-1] == (key, b"experience-7")
+        inbox.wait_for((key, b"experience-7"))
+        assert inbox.payloads() == [b"experience-7"]
 
 
 def test_daemon_config_from_zenoh_params_connects(router, certs):
@@ -195,7 +196,7 @@ def test_vehicle_cannot_publish_outside_its_own_keys(router, certs):
         time.sleep(DENIED_S)
 
         for inbox in (exp_a, exp_b, model_at_trainer, model_at_aggregator, round_at_trainer):
-            assert forged not in [payload for _, payload in inbox.drain()]
+            assert forged not in inbox.payloads(), f"a forged message reached {inbox.sub.key_expr}"
         del exp_a, exp_b, model_at_trainer, model_at_aggregator, round_at_trainer
 
 
