@@ -101,11 +101,15 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
             log = tmp_path / "logs" / "trainer-A.log"
             wait_for(lambda: len(log_events(log, "trainer_started")) == 2, 60, "the trainer to restart")
             assert int(log_events(log, "trainer_started")[1]["stored"]) == stored
+            send_bad_messages(router)
 
             wait_for(lambda: len(watcher.global_models) >= 2, 90, "round 1 to be aggregated")
             assert procs.stop("aggregator") == 0
             last = max(g.round for g in watcher.global_models)
             procs.start("aggregator", "aggregator")
+            ca_log = tmp_path / "logs" / "aggregator.log"
+            wait_for(lambda: len(log_events(ca_log, "aggregator_started")) == 2, 60, "the aggregator to restart")
+            send_bad_messages(router)
             wait_for(lambda: procs.tiers["aggregator"].process.poll() is not None, 180, "the resumed aggregator to finish")
             assert procs.tiers["aggregator"].process.returncode == 0
             started = log_events(tmp_path / "logs" / "aggregator.log", "aggregator_started")
@@ -113,5 +117,34 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
             resumed = [r.round for r in watcher.round_starts][-(5 - last - 1):]
             assert resumed[0] == last + 1 and sorted({g.round for g in watcher.global_models}) == [0, 1, 2, 3, 4]
         finally:
-            procs.stop_all()
+            codes = procs.stop_all()
             sub.undeclare()
+    assert codes == {"vehicle-A": 0, "trainer-A": 0, "aggregator": 0}
+    # the bad messages were counted and dropped; nobody died of them
+    assert procs.read_stats("trainer-A")["rejected"].get("experience", 0) >= 2
+    assert procs.read_stats("vehicle-A")["rejected"].get("edge_model", 0) >= 1
+    assert procs.read_stats("aggregator")["rejected"].get("local_update", 0) >= 1
+
+
+def send_bad_messages(session) -> None:
+    """Garbage, a wrong kind, a non-finite model and a wrong-shaped update, on the tiers' own keys."""
+    import msgpack
+
+    from common import keys
+    from common.codec import encode, weights_to_wire
+    from common.messages import LocalUpdate
+
+    nan_weights = {"schema_version": 1, "kind": "round_start", "round": 99, "deadline_s": 5.0, "strategy": "density",
+                   "global_version": 0, "weights": {"tensors": {"w": {"shape": [1], "dtype": "float32",
+                                                                       "data": np.array([np.nan], np.float32).tobytes()}},
+                                                     "checksum": "0" * 64}}
+    wrong_shape = LocalUpdate(round=0, intersection="A", weights=weights_to_wire({"w": np.ones(3)}), density=1.0,
+                              samples=1, train_loss=0.1, steps=1)
+    for key, payload in (
+        (keys.experience("A", "intruder"), b"\x00garbage"),
+        (keys.experience("A", "intruder"), msgpack.packb({"kind": "experience", "schema_version": 7})),
+        (keys.CLOUD_ROUND, msgpack.packb(nan_weights)),
+        (keys.cloud_update("A"), encode(wrong_shape)),
+        (keys.edge_model("A"), b"not a model"),
+    ):
+        session.put(key, payload)
