@@ -117,6 +117,10 @@ class CloudAggregator:
                     retries += 1
                     if retries > fed.max_round_retries:
                         raise QuorumError(f"round {self.next_round} missed its quorum of {fed.quorum} {retries} times")
+            if fed.linger and not self.stop:
+                event(log, "lingering", rounds_done=self.next_round, version=self.version)
+                while not self.stop.wait(0.5):
+                    pass
         finally:
             token.undeclare()
             for h in handles:

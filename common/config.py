@@ -132,10 +132,11 @@ class FederationParams(_Section):
     max_round_retries: int = Field(3, ge=0, description="rounds re-run after a missed quorum before giving up")
     local_steps: int = Field(600, ge=1, description="gradient steps an edge trainer takes per round (10 × 600 = the paper's 6000)")
     checkpoint_dir: str = "runs/aggregator"
+    linger: bool = Field(False, description="after the last round, keep serving the global model until stopped")
 
 
 class StoreParams(_Section):
-    path: str = "runs/experience"
+    path: str = Field("runs/experience", description="directory of the experience stores: one SQLite file per intersection")
     max_records: int = Field(200_000, ge=1, description="oldest records are dropped past this")
 
 

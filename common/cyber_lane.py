@@ -101,17 +101,16 @@ def cyber_lane_state(
     per neighbour (nearest first) [gap, v, a, last action]; absent neighbours are [pad_gap, 0, 0, 0]."""
     view = view if view is not None else cyber_lane(fleet, offset, arrival_time_filter)
     idx, found = cyber_lane_neighbors(view, n_neighbors)
-    shape = view.gap.shape
-
-    def pick(field: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(np.broadcast_to(field, shape), idx, axis=-1)
-
-    neigh = np.stack([pick(view.gap), pick(view.velocity), pick(view.acceleration), pick(view.last_action)], -1)
-    absent = np.array([pad_gap, 0.0, 0.0, 0.0])
-    neigh = np.where(found[..., None], neigh, absent)
-    ego = np.stack([fleet.position, fleet.velocity, fleet.acceleration, fleet.last_action], axis=-1)
-    state = np.concatenate([ego, neigh.reshape(shape[:3] + (FEATURES_PER_VEHICLE * n_neighbors,))], axis=-1)
-    return state.astype(np.float32)
+    b, lanes, k, m = view.gap.shape
+    state = np.empty((b, lanes, k, 1 + n_neighbors, FEATURES_PER_VEHICLE), dtype=np.float32)
+    state[..., 0, :] = np.stack([fleet.position, fleet.velocity, fleet.acceleration, fleet.last_action], axis=-1)
+    state[..., 1:, 0] = np.take_along_axis(view.gap, idx, axis=-1)
+    # one gather of the candidates' own features: flat index (intersection·lane, candidate)
+    features = np.stack([view.velocity, view.acceleration, view.last_action], axis=-1).reshape(b * lanes * m, 3)
+    rows = (np.arange(b * lanes) * m).reshape(b, lanes, 1, 1)
+    state[..., 1:, 1:] = features[rows + idx]
+    state[..., 1:, :][~found] = (pad_gap, 0.0, 0.0, 0.0)
+    return state.reshape(b, lanes, k, FEATURES_PER_VEHICLE * (1 + n_neighbors))
 
 
 @dataclass

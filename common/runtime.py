@@ -150,23 +150,43 @@ def wait_until(predicate, timeout_s: float, stop: StopFlag | None = None, poll_s
     return True
 
 
+def open_with_retry(cfg: DUCFConfig, stop: StopFlag, timeout_s: float | None, logger: logging.Logger):
+    """Open the session, retrying in 1 s attempts so that SIGTERM still works while no router is up;
+    exit 3 after `timeout_s` (None: wait for ever), exit 0 if stopped while waiting."""
+    import zenoh
+
+    from common.zenoh_session import make_config
+
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    attempt = min(1.0, timeout_s) if timeout_s else 1.0
+    waiting = False
+    while True:
+        try:
+            return zenoh.open(make_config(cfg.zenoh, connect_timeout_s=attempt))
+        except Exception as exc:  # zenoh raises a plain ZError when no router answers in time
+            if stop:
+                event(logger, "stopped", signal=stop.signal, while_="waiting for the router")
+                raise typer.Exit(EXIT_OK) from None
+            if deadline is not None and time.monotonic() >= deadline:
+                event(logger, "no_router", logging.ERROR, endpoints=list(cfg.zenoh.connect), reason=str(exc))
+                raise typer.Exit(EXIT_NO_ROUTER) from None
+            if not waiting:
+                event(logger, "waiting_for_router", logging.WARNING, endpoints=list(cfg.zenoh.connect))
+                waiting = True
+
+
 def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None) -> None:
     """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats.
 
     Exit codes: 0 done or stopped by a signal, 2 bad config, 3 no router in time, 4 no quorum, 1 a bug.
     """
-    import zenoh
-
-    from common.zenoh_session import make_config
-
     logger = logging.getLogger(f"ducf.{name}")
     event(logger, "starting", daemon=name, config=masked(cfg))
+    if os.environ.get("DUCF_DRY_RUN"):  # the command line and config are valid: stop before connecting
+        event(logger, "dry_run", daemon=name)
+        return
     stop = StopFlag()
-    try:
-        session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=connect_timeout_s))
-    except Exception as exc:  # zenoh raises a plain ZError when no router answers in time
-        event(logger, "no_router", logging.ERROR, endpoints=list(cfg.zenoh.connect), reason=str(exc))
-        raise typer.Exit(EXIT_NO_ROUTER) from None
+    session = open_with_retry(cfg, stop, connect_timeout_s, logger)
     code = EXIT_OK
     daemon = None
     try:

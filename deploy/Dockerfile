@@ -27,8 +27,9 @@ COPY edge_trainer/ edge_trainer/
 COPY cloud_aggregator/ cloud_aggregator/
 COPY deploy/*.py deploy/
 
-# The install line of README.md, section "Install" (running: `pip install .`; the tests use
-# `pip install -e ".[test]"`). tests/unit/test_deploy_files.py checks the two lines agree.
+# The install line of README.md, section "Set up and run (fresh machine, Python 3.11)": `pip install .`
+# for running (the tests use `pip install -e ".[test]"`). tests/unit/test_deploy_files.py checks
+# that the two agree.
 RUN pip install .
 
 # Experience stores and checkpoints live on named volumes mounted under /data (docker-compose.yml).

@@ -4,6 +4,8 @@
 #
 #   deploy/make_certs.sh                       # CA + certificates into deploy/certs/ (git-ignored)
 #   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.secure.yml up -d --build
+#   ducf status --connect tls/127.0.0.1:7447 --set zenoh.tls_root_ca=deploy/certs/ca.pem \
+#       --set zenoh.tls_cert=deploy/certs/monitor.pem --set zenoh.tls_key=deploy/certs/monitor.key
 #
 # Certificates: each container mounts only what it needs, read-only, under /certs: the CA
 # certificate, and its own certificate and key (CN = its role: aggregator, trainer-X, vehicle-X;
@@ -30,7 +32,7 @@ services:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/aggregator.pem:/certs/aggregator.pem:ro
       - ${DUCF_CERTS:-./certs}/aggregator.key:/certs/aggregator.key:ro
-    command: ["ducf", "aggregator", "--log-json", "--set", "federation.checkpoint_dir=/data/checkpoints", "--set", "federation.expected_trainers=4",
+    command: ["ducf", "aggregator", "--log-json", "--set", "federation.checkpoint_dir=/data/checkpoints", "--set", "federation.expected_trainers=4", "--set", "federation.linger=true",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/aggregator.pem", "--set", "zenoh.tls_key=/certs/aggregator.key"]
     healthcheck:
       test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "aggregator/cloud", "--timeout", "5",
@@ -43,7 +45,7 @@ services:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-A.pem:/certs/trainer-A.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-A.key:/certs/trainer-A.key:ro
-    command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json", "--set", "store.path=/data/experience/store.sqlite",
+    command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-A.pem", "--set", "zenoh.tls_key=/certs/trainer-A.key"]
     healthcheck:
       test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/A", "--timeout", "5",
@@ -69,7 +71,7 @@ services:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-B.pem:/certs/trainer-B.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-B.key:/certs/trainer-B.key:ro
-    command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json", "--set", "store.path=/data/experience/store.sqlite",
+    command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-B.pem", "--set", "zenoh.tls_key=/certs/trainer-B.key"]
     healthcheck:
       test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/B", "--timeout", "5",
@@ -95,7 +97,7 @@ services:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-C.pem:/certs/trainer-C.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-C.key:/certs/trainer-C.key:ro
-    command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json", "--set", "store.path=/data/experience/store.sqlite",
+    command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-C.pem", "--set", "zenoh.tls_key=/certs/trainer-C.key"]
     healthcheck:
       test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/C", "--timeout", "5",
@@ -121,7 +123,7 @@ services:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-D.pem:/certs/trainer-D.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-D.key:/certs/trainer-D.key:ro
-    command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json", "--set", "store.path=/data/experience/store.sqlite",
+    command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-D.pem", "--set", "zenoh.tls_key=/certs/trainer-D.key"]
     healthcheck:
       test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/D", "--timeout", "5",

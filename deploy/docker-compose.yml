@@ -67,7 +67,7 @@ services:
     <<: *ducf
     command: ["ducf", "aggregator", "--log-json",
               "--set", "federation.checkpoint_dir=/data/checkpoints",
-              "--set", "federation.expected_trainers=4"]
+              "--set", "federation.expected_trainers=4", "--set", "federation.linger=true"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - checkpoints:/data/checkpoints
@@ -79,7 +79,7 @@ services:
   trainer-A:
     <<: *ducf
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
-              "--set", "store.path=/data/experience/store.sqlite"]
+              "--set", "store.path=/data/experience"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-A:/data/experience
@@ -100,7 +100,7 @@ services:
   trainer-B:
     <<: *ducf
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
-              "--set", "store.path=/data/experience/store.sqlite"]
+              "--set", "store.path=/data/experience"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-B:/data/experience
@@ -121,7 +121,7 @@ services:
   trainer-C:
     <<: *ducf
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
-              "--set", "store.path=/data/experience/store.sqlite"]
+              "--set", "store.path=/data/experience"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-C:/data/experience
@@ -142,7 +142,7 @@ services:
   trainer-D:
     <<: *ducf
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
-              "--set", "store.path=/data/experience/store.sqlite"]
+              "--set", "store.path=/data/experience"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-D:/data/experience

@@ -125,9 +125,11 @@ class Processes:
             base += ["--set", s]
         return base
 
-    def start(self, name: str, command: str, *args: str) -> Tier:
+    def start(self, name: str, command: str, *args: str, daemon: bool = True) -> Tier:
+        """Start `ducf COMMAND ARGS`; a daemon also gets the run's endpoint, config and stats file."""
         stats = self.out / "stats" / f"{name}.json"
-        tier = Tier(name, self.argv(command, *args, stats=stats), stats)
+        argv = self.argv(command, *args, stats=stats) if daemon else [sys.executable, "-m", "deploy.cli", command, *args]
+        tier = Tier(name, argv, stats)
         logfile = open(self.out / "logs" / f"{name}.log", "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         tier.process = subprocess.Popen(tier.argv, stdout=logfile, stderr=subprocess.STDOUT, env=env)
@@ -159,8 +161,8 @@ class Processes:
         """Vehicles first, then trainers, then the aggregator, so every upload finds its trainer listening
         (the counters of both ends then agree); each group stops in parallel."""
         codes: dict[str, int | None] = {}
-        for prefix in ("vehicle", "trainer", "aggregator"):
-            group = [n for n in self.tiers if n.startswith(prefix)]
+        for prefix in ("vehicle", "trainer", "aggregator", ""):  # "" = whatever is left (a router)
+            group = [n for n in self.tiers if n.startswith(prefix) and n not in codes]
             for name in group:
                 self.signal(name)
             codes.update({name: self.stop(name) for name in group})
@@ -259,13 +261,15 @@ def run_up(
     with embedded_router([endpoint]) as router:
         subscriber = router.declare_subscriber("ducf/**", watcher)
         procs = Processes(out, endpoint, sets, config)
-        procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}")
-        for x, density in intersections:
-            procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}")
-            procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}")
-        ca_code = _follow(procs, watcher, cfg.federation.rounds, progress)
-        codes = procs.stop_all()
-        subscriber.undeclare()
+        try:
+            procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}")
+            for x, density in intersections:
+                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}")
+                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}")
+            ca_code = _follow(procs, watcher, cfg.federation.rounds, progress)
+        finally:  # whatever happens here (Ctrl-C included), no tier outlives the launcher
+            codes = procs.stop_all()
+            subscriber.undeclare()
     codes["aggregator"] = ca_code
     wall = time.monotonic() - started
     stats = {name: procs.read_stats(name) for name in procs.tiers}

@@ -16,8 +16,8 @@ trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's m
                subscribe to x's experience (single and batched) and clock, and to the
                cloud round and model (and get them); hold ``ducf/alive/trainer/x``
 aggregator     the only one to put ``ducf/cloud/round`` and ``ducf/cloud/model`` and to
-               serve them; subscribe to ``ducf/cloud/update/*`` and every edge's metrics;
-               hold ``ducf/alive/aggregator/*``
+               serve them (it may also subscribe to them); subscribe to
+               ``ducf/cloud/update/*`` and every edge's metrics; hold ``ducf/alive/aggregator/*``
 monitor        subscribe to every edge's metrics
 everyone       watch liveliness ``ducf/alive/**`` (who is up is no secret)
 =============  ===========================================================================
@@ -30,13 +30,14 @@ How a grant becomes ACL rules. A router filters each message twice: on *ingress*
 that sent it and on *egress* to each face it forwards it to, with the subject of that face. With
 ``default_permission: deny`` both must be allowed, so a grant to publish on K allows ``put`` and
 ``delete`` in from that CN, and a grant to subscribe to K allows ``declare_subscriber`` in and
-``put``/``delete`` out to it (queries and liveliness likewise). Declarations also travel out: a
-client only sends a put when it knows of a matching subscriber (write-side filtering), so a
-publisher must be told of the subscribers it may feed; the egress ``declare_subscriber`` (and
-``declare_queryable`` for a querier) rules list exactly the other roles' subscription keys that
-overlap the CN's own rights. A rule matches a message only when one of its key expressions
-*includes* the message's key, so a subscription wider than the grant (``ducf/**``) is refused
-outright rather than narrowed.
+``put``/``delete`` out to it (queries and liveliness likewise). Declarations travel out too: a
+declared publisher sends nothing until it has heard of a matching subscriber (write-side
+filtering; checked: with the egress ``declare_subscriber`` rule removed, a vehicle's publisher never
+matched and its experience never arrived), so the ``learn-subscribers`` rule of a CN lists exactly
+the other roles' subscription keys that overlap what it may publish (``learn-queryables``
+likewise for a querier). A rule matches a message only when one of its key expressions *includes*
+the message's key, so a subscription wider than the grant (``ducf/**``) is refused outright rather
+than narrowed.
 """
 
 from __future__ import annotations

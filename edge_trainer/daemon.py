@@ -112,11 +112,17 @@ class EdgeTrainer:
         self.publish_model()
         self.publish_threshold()
         try:
+            idle = 0
             while not self.stop:
                 self.drain_inbox()
                 self.maybe_start_round()
-                if not self.train_chunk():
-                    self.stop.wait(0.005)
+                if self.train_chunk():
+                    idle = 0
+                    continue
+                idle += 1
+                if idle % 100 == 0:  # every 0.5 s idle: re-announce Th and our progress (a message can be lost
+                    self.publish_threshold()  # while the router is away, and the vehicles wait on it)
+                self.stop.wait(0.005)
         finally:
             self.drain_inbox()
             self.persist()

@@ -143,13 +143,14 @@ class World:
 
     def _enter_vehicles(self, now: float) -> None:
         w = self.world
-        for lane in range(N_LANES):
+        waiting = self.queue_count > 0
+        if not waiting.any():
+            return
+        last = np.where(self.fleet.active, self.fleet.position, -np.inf).max(axis=2)
+        ready_all = waiting & (last <= w.lane_length - w.entry_gap)  # (B, 4); a lane's entry only sees its own lane
+        for lane in np.nonzero(ready_all.any(axis=0))[0]:  # lanes in order: later lanes see earlier bookings
             fleet = self.fleet
-            last = np.where(fleet.active[:, lane], fleet.position[:, lane], -np.inf).max(axis=1)
-            ready = (self.queue_count[:, lane] > 0) & (last <= w.lane_length - w.entry_gap)
-            bs = np.nonzero(ready)[0]
-            if bs.size == 0:
-                continue
+            bs = np.nonzero(ready_all[:, lane])[0]
             plan = np.full(bs.size, np.nan)
             if self.rule.variant == "default":
                 plan, feasible = plan_slots(fleet, lane, bs, now, w, self.rule)

@@ -1,0 +1,45 @@
+"""Stop the router mid-run and start it again: the tiers reconnect and the run finishes."""
+
+import pytest
+
+from common.zenoh_session import free_tcp_port
+from deploy.launcher import Processes, TrafficWatcher
+from tests.integration.harness import FAST, log_events, wait_for
+
+pytestmark = pytest.mark.integration
+
+
+def test_tiers_reconnect_after_the_router_comes_back(tmp_path):
+    from common.config import ZenohParams
+    from common.zenoh_session import open_session
+
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sets = [*FAST, "federation.rounds=4", "federation.round_deadline_s=8", "federation.max_round_retries=10",
+            f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
+    procs = Processes(tmp_path, endpoint, sets, None)
+    watcher = TrafficWatcher()
+    try:
+        procs.start("router", "router", "--listen", endpoint, daemon=False)
+        procs.start("aggregator", "aggregator")
+        procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1200")
+        procs.start("vehicle-A", "vehicle", "--intersection", "A", "--density", "1200")
+        ca_log = tmp_path / "logs" / "aggregator.log"
+        wait_for(lambda: len(log_events(ca_log, "round_aggregated")) >= 1, 120, "round 0")
+
+        assert procs.stop("router") == 0  # the router goes away mid-run …
+        for name in ("aggregator", "trainer-A", "vehicle-A"):
+            assert procs.tiers[name].process.poll() is None, f"{name} died with its router"
+        procs.tiers.pop("router")
+        procs.start("router", "router", "--listen", endpoint, daemon=False)  # … and comes back
+        with open_session(ZenohParams(connect=(endpoint,))) as s:
+            sub = s.declare_subscriber("ducf/**", watcher)
+            wait_for(lambda: watcher.messages["VI->ET"] > 0, 60, "vehicle traffic through the new router")
+            sub.undeclare()
+        wait_for(lambda: procs.tiers["aggregator"].process.poll() is not None, 240, "the run to finish")
+        assert procs.tiers["aggregator"].process.returncode == 0
+        rounds = [int(e["round"]) for e in log_events(ca_log, "round_aggregated")]
+        assert rounds == [0, 1, 2, 3]
+    finally:
+        codes = procs.stop_all()
+    assert all(code == 0 for code in codes.values()), codes

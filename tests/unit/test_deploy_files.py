@@ -1,0 +1,343 @@
+"""deploy/: the compose files, the Dockerfile, the router configs and the TOML example agree with
+each other, with the README and with the code (no Docker engine needed: files are only parsed)."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import re
+import subprocess
+import tomllib
+from pathlib import Path
+
+import json5
+import pytest
+import yaml
+import zenoh
+
+from common import keys
+from common.config import load_config
+from deploy import secure_profile as sp
+
+ROOT = Path(__file__).resolve().parents[2]
+DEPLOY = ROOT / "deploy"
+COMPOSE = DEPLOY / "docker-compose.yml"
+SECURE_COMPOSE = DEPLOY / "docker-compose.secure.yml"
+DENSITIES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
+DUCF_SERVICES = {"aggregator", *(f"{role}-{x}" for x in DENSITIES for role in ("trainer", "vehicle"))}
+
+
+def load_compose(path: Path = COMPOSE) -> dict:
+    return yaml.safe_load(path.read_text())
+
+
+def compose_commands(path: Path = COMPOSE) -> dict[str, list[str]]:
+    """Every DUCF service's command as an argv list (``ducf …``), by service name.
+
+    The router's command (arguments to the zenohd image's entrypoint) is not ours and is left out.
+    """
+    out = {}
+    for name, service in load_compose(path)["services"].items():
+        command = service.get("command")
+        if isinstance(command, str):
+            raise AssertionError(f"{path.name}: service {name}: write the command as an argv list, not a string")
+        if command and command[0] == "ducf":
+            assert all(isinstance(a, str) for a in command), f"{name}: every argument must be a string: {command}"
+            out[name] = list(command)
+    return out
+
+
+def compose_healthchecks(path: Path = COMPOSE) -> dict[str, list[str]]:
+    """Every DUCF service's health check as an argv list (its ``CMD`` form, ``CMD`` dropped)."""
+    out = {}
+    for name, service in load_compose(path)["services"].items():
+        test = service.get("healthcheck", {}).get("test")
+        if test and test[0] == "CMD" and test[1] == "ducf":
+            out[name] = list(test[1:])
+    return out
+
+
+def option(argv: list[str], name: str) -> str:
+    assert name in argv, f"{name} missing from {argv}"
+    return argv[argv.index(name) + 1]
+
+
+def sets(argv: list[str]) -> dict[str, str]:
+    return dict(argv[i + 1].split("=", 1) for i, a in enumerate(argv) if a == "--set")
+
+
+def mounts(service: dict) -> dict[str, str]:
+    """Container path → source of a service's short-syntax volumes (without :ro)."""
+    out = {}
+    for v in service.get("volumes", []):
+        match = re.fullmatch(r"((?:\$\{[^}]*\}|[^:$])+):([^:]+)(?::(?:ro|rw))?", v)
+        assert match, f"cannot read the volume {v!r}"
+        out[match[2]] = match[1]
+    return out
+
+
+# ------------------------------------------------------------------------------ docker-compose.yml
+
+def test_compose_has_every_service_with_restart_and_healthcheck():
+    services = load_compose()["services"]
+    assert set(services) == DUCF_SERVICES | {"zenohd"}
+    for name, service in services.items():
+        assert service.get("restart") == "unless-stopped", name
+        test = service.get("healthcheck", {}).get("test")
+        assert test and test[0] in ("CMD", "CMD-SHELL"), f"{name} has no health check"
+
+
+def test_router_is_the_pinned_official_image_with_our_config():
+    router = load_compose()["services"]["zenohd"]
+    assert router["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    config_path = option(router["command"], "-c")
+    assert mounts(router)[config_path] == "./zenohd.json5"
+    assert any(p.endswith(":7447") for p in router["ports"])
+    assert all(str(p).startswith("127.0.0.1:") for p in router["ports"]), "publish the router on loopback only"
+    assert "7447" in " ".join(router["healthcheck"]["test"])
+
+
+def test_ducf_services_share_image_environment_and_config():
+    services = load_compose()["services"]
+    images = {services[name]["image"] for name in DUCF_SERVICES}
+    assert len(images) == 1, f"one image for all tiers, got {images}"
+    for name in DUCF_SERVICES:
+        s = services[name]
+        assert s["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}, name
+        assert s["environment"]["DUCF_CONNECT"] == "tcp/zenohd:7447", name
+        assert s["environment"]["DUCF_CONFIG"] == "/config/ducf.toml", name
+        assert mounts(s)["/config/ducf.toml"] == "${DUCF_TOML:-./ducf.toml}", name
+        assert "zenohd" in s["depends_on"], name
+
+
+def test_commands_run_each_tier_with_its_intersection_and_density():
+    commands = compose_commands()
+    assert set(commands) == DUCF_SERVICES
+    assert commands["aggregator"][:2] == ["ducf", "aggregator"]
+    for x, density in DENSITIES.items():
+        for role in ("trainer", "vehicle"):
+            argv = commands[f"{role}-{x}"]
+            assert argv[:2] == ["ducf", role]
+            assert option(argv, "--intersection") == x and float(option(argv, "--density")) == density
+    for argv in commands.values():
+        assert "--log-json" in argv
+        load_config(None, [f"{k}={v}" for k, v in sets(argv).items()])  # every --set is a valid config value
+
+
+def test_state_lives_on_named_volumes():
+    compose = load_compose()
+    services, declared = compose["services"], set(compose["volumes"])
+    commands = compose_commands()
+    used = []
+    for name, key in [("aggregator", "federation.checkpoint_dir"), *((f"trainer-{x}", "store.path") for x in DENSITIES)]:
+        path = sets(commands[name])[key]
+        volume = [src for target, src in mounts(services[name]).items() if path == target or path.startswith(target + "/")]
+        assert len(volume) == 1 and volume[0] in declared, f"{name}: {key}={path} is not on a named volume"
+        used.append(volume[0])
+    assert len(set(used)) == len(used), f"each trainer and the aggregator need a volume of their own: {used}"
+
+
+def test_healthchecks_expect_each_services_liveliness_token():
+    checks = compose_healthchecks()
+    assert set(checks) == DUCF_SERVICES
+    role_of = {"aggregator": keys.ROLE_CA, "trainer": keys.ROLE_ET, "vehicle": keys.ROLE_VI}
+    for name, argv in checks.items():
+        assert argv[:2] == ["ducf", "status"]
+        assert option(argv, "--connect") == "tcp/zenohd:7447"
+        assert float(option(argv, "--timeout")) > 0
+        role, _, node = option(argv, "--expect").partition("/")
+        assert role == role_of[name.split("-")[0]], name
+        keys.alive(role, node)  # a well-formed liveliness key
+        if name != "aggregator":
+            assert node == name.split("-")[1]
+
+
+def test_compose_commands_are_argv_lists():
+    for path in (COMPOSE, SECURE_COMPOSE):
+        for name, argv in compose_commands(path).items():
+            assert argv[0] == "ducf" and all(isinstance(a, str) and a for a in argv), (path.name, name)
+
+
+# ---------------------------------------------------------------------- docker-compose.secure.yml
+
+def test_secure_override_adds_tls_to_every_command_and_healthcheck():
+    base, secure = load_compose()["services"], load_compose(SECURE_COMPOSE)["services"]
+    assert set(secure) == set(base)
+    base_cmds, secure_cmds = compose_commands(), compose_commands(SECURE_COMPOSE)
+    base_checks, secure_checks = compose_healthchecks(), compose_healthchecks(SECURE_COMPOSE)
+    for name in DUCF_SERVICES:
+        tls = [a for o in sp.client_overrides(sp.CONTAINER_CERT_DIR, name) for a in ("--set", o)]
+        assert secure_cmds[name] == base_cmds[name] + tls, f"{name}: the secure command drifted from the base one"
+        expected_check = [a if a != "tcp/zenohd:7447" else "tls/zenohd:7447" for a in base_checks[name]] + tls
+        assert secure_checks[name] == expected_check, name
+        assert secure[name]["environment"]["DUCF_CONNECT"] == "tls/zenohd:7447"
+        certs = mounts(secure[name])
+        assert set(certs) == {f"/certs/{f}" for f in ("ca.pem", f"{name}.pem", f"{name}.key")}, \
+            f"{name} must mount only the CA and its own certificate and key"
+        assert all(v.endswith(":ro") for v in secure[name]["volumes"])
+
+
+def test_secure_override_switches_the_router_config():
+    router = load_compose(SECURE_COMPOSE)["services"]["zenohd"]
+    m = mounts(router)
+    assert m[option(router["command"], "-c")] == "./zenohd-secure.json5"
+    assert {t for t in m if t.startswith("/certs/")} == {"/certs/ca.pem", "/certs/router.pem", "/certs/router.key"}
+
+
+# ------------------------------------------------------------------------------ router configs
+
+@pytest.mark.parametrize("name", ["zenohd.json5", "zenohd-secure.json5"])
+def test_router_configs_parse(name):
+    path = DEPLOY / name
+    conf = json5.loads(path.read_text())
+    assert conf["mode"] == "router"
+    assert conf["scouting"]["multicast"]["enabled"] is False
+    assert conf["transport"]["shared_memory"]["enabled"] is False
+    zenoh.Config.from_file(str(path))  # zenoh's own parser: unknown keys or bad values raise
+
+
+def test_plain_router_listens_on_tcp_7447():
+    conf = json5.loads((DEPLOY / "zenohd.json5").read_text())
+    assert conf["listen"]["endpoints"] == ["tcp/[::]:7447"]
+
+
+def test_committed_secure_router_config_is_the_generated_one():
+    committed = (DEPLOY / "zenohd-secure.json5").read_text()
+    assert committed == sp.compose_secure_router_text(), \
+        "deploy/zenohd-secure.json5 is stale: run python -m deploy.secure_profile --write deploy/zenohd-secure.json5"
+    assert json5.loads(committed) == sp.write_secure_router_config("/certs", "tls/[::]:7447", sp.COMPOSE_INTERSECTIONS)
+
+
+def test_secure_router_is_tls_only_mutual_and_default_deny():
+    conf = sp.write_secure_router_config("/certs", "tls/[::]:7447", ["A"])
+    tls = conf["transport"]["link"]["tls"]
+    assert conf["transport"]["link"]["protocols"] == ["tls"] and tls["enable_mtls"] is True
+    assert tls["root_ca_certificate"] == "/certs/ca.pem"
+    assert (tls["listen_certificate"], tls["listen_private_key"]) == ("/certs/router.pem", "/certs/router.key")
+    acl = conf["access_control"]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in acl["rules"])
+    with pytest.raises(ValueError, match="TLS only"):
+        sp.write_secure_router_config("/certs", "tcp/[::]:7447", ["A"])
+
+
+def _ingress_puts(acl: dict) -> dict[str, set[str]]:
+    """Common name → key expressions it may put (ingress put rules of its policy)."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    out = {}
+    for policy in acl["policies"]:
+        (subject,) = policy["subjects"]
+        cns = next(s["cert_common_names"] for s in acl["subjects"] if s["id"] == subject)
+        for cn in cns:
+            out[cn] = {k for rid in policy["rules"] for k in rules[rid]["key_exprs"]
+                       if "put" in rules[rid]["messages"] and rules[rid]["flows"] == ["ingress"]}
+    return out
+
+
+def test_acl_rights_by_role():
+    acl = sp.access_control(sp.COMPOSE_INTERSECTIONS)
+    puts = _ingress_puts(acl)
+    expected_cns = {"aggregator", "monitor", *(f"{r}-{x}" for x in sp.COMPOSE_INTERSECTIONS for r in ("trainer", "vehicle"))}
+    assert set(puts) == expected_cns
+    for cn, allowed in puts.items():
+        may_publish_cloud = {keys.CLOUD_ROUND, keys.cloud_model()} & allowed
+        assert bool(may_publish_cloud) == (cn == "aggregator"), f"{cn} may put {may_publish_cloud}"
+    assert puts["monitor"] == set()
+    for x in sp.COMPOSE_INTERSECTIONS:
+        assert puts[f"vehicle-{x}"] == {keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)}
+        assert puts[f"trainer-{x}"] == {keys.edge_model(x), keys.edge_threshold(x), keys.cloud_update(x)}
+    for r in acl["rules"]:
+        for k in r["key_exprs"]:
+            zenoh.KeyExpr(k)  # canonical key expressions only
+            assert k.startswith(f"{keys.PREFIX}/"), r["id"]
+
+
+def test_grants_refuse_bad_intersections():
+    for bad in ([], ["A", "A"], ["A/B"], ["*"]):
+        with pytest.raises(ValueError):
+            sp.role_grants(bad)
+
+
+def test_client_tls_config_keys():
+    conf = zenoh.Config()
+    for key, value in sp.client_tls_config("/certs", "vehicle-A").items():
+        conf.insert_json5(key, json.dumps(value))  # each key exists in zenoh's config
+    assert sp.client_tls_config("/certs", "vehicle-A") == {
+        "transport/link/tls/root_ca_certificate": "/certs/ca.pem",
+        "transport/link/tls/connect_certificate": "/certs/vehicle-A.pem",
+        "transport/link/tls/connect_private_key": "/certs/vehicle-A.key",
+        "transport/link/tls/enable_mtls": True,  # without it a client presents no certificate
+    }
+
+
+def test_secure_profile_cli_writes_the_file(tmp_path):
+    out = tmp_path / "secure.json5"
+    assert sp.main(["--write", str(out)]) == 0
+    assert out.read_text() == sp.compose_secure_router_text()
+
+
+# ------------------------------------------------------------------------------ Dockerfile, README
+
+def _dockerfile() -> list[str]:
+    return [line.strip() for line in (DEPLOY / "Dockerfile").read_text().splitlines()]
+
+
+def test_dockerfile_base_and_what_it_copies():
+    lines = _dockerfile()
+    assert "FROM python:3.11-slim" in lines
+    copies = [line for line in lines if line.startswith("COPY")]
+    assert not any(re.match(r"COPY (\.|deploy/?) ", c) for c in copies), "never copy deploy/ whole: deploy/certs holds keys"
+
+
+def test_dockerfile_installs_with_the_readme_line():
+    runs = [line.removeprefix("RUN ").strip() for line in _dockerfile() if line.startswith("RUN pip install")]
+    assert len(runs) == 1, f"one pip install line in the Dockerfile, got {runs}"
+    readme = ROOT / "README.md"
+    if not readme.exists():
+        pytest.skip("README.md does not exist yet: cannot compare its install line with the Dockerfile's")
+    # command lines, split at && (the README chains `pip install . && ducf up`)
+    candidates = {re.sub(r"^\$\s*", "", part.strip()) for line in readme.read_text().splitlines() for part in line.split("&&")}
+    running = {c for c in candidates if c.startswith("pip install") and "-e" not in c.split() and "[" not in c}
+    if not running:
+        pytest.skip("README.md has no running install line (`pip install .`) yet")
+    assert runs[0] in running, f"Dockerfile installs with {runs[0]!r}, README.md says {sorted(running)}"
+
+
+# ------------------------------------------------------------------------------ the rest
+
+def test_example_toml_loads_and_its_commented_keys_are_valid(tmp_path):
+    text = (DEPLOY / "ducf.toml").read_text()
+    load_config(DEPLOY / "ducf.toml")
+    uncommented = re.sub(r"^# (\w+ = \S+)(\s+#.*)?$", r"\1", text, flags=re.M)
+    assert uncommented != text
+    (tmp_path / "all.toml").write_text(uncommented)
+    tomllib.loads(uncommented)
+    load_config(tmp_path / "all.toml")
+
+
+def test_certificates_are_git_ignored_and_the_script_is_sound():
+    assert "deploy/certs/" in (ROOT / ".gitignore").read_text().split()
+    script = DEPLOY / "make_certs.sh"
+    assert script.stat().st_mode & 0o111, "make_certs.sh must be executable"
+    subprocess.run(["bash", "-n", str(script)], check=True)
+
+
+@pytest.mark.parametrize("compose", [COMPOSE, COMPOSE.parent / "docker-compose.secure.yml"], ids=["plain", "secure"])
+def test_every_compose_command_is_a_valid_ducf_invocation(compose, tmp_path):
+    """Each service's command parses and resolves its config (DUCF_DRY_RUN stops before connecting);
+    each healthcheck's command exists."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, DUCF_DRY_RUN="1", DUCF_CONFIG=str(COMPOSE.parent / "ducf.toml"), DUCF_CONNECT="tcp/127.0.0.1:1")
+    commands = compose_commands(compose)
+    assert commands
+    for name, argv in commands.items():
+        assert argv[0] == "ducf", name
+        result = subprocess.run([sys.executable, "-m", "deploy.cli", *argv[1:]], env=env, capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, (name, result.stderr[-2000:])
+        assert "dry_run" in result.stderr, name
+    for name, argv in compose_healthchecks(compose).items():
+        result = subprocess.run([sys.executable, "-m", "deploy.cli", argv[1], "--help"], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0 and "--expect" in result.stdout, name
