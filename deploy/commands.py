@@ -52,7 +52,14 @@ def up(
     setup_logging(log_json, log_level)
     sets = list(set_ or []) + ([f"federation.rounds={rounds}"] if rounds is not None else [])
     daemon_config(config, sets, None)  # validate before anything starts
-    summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True)
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the run like Ctrl-C: tiers first
+    try:
+        summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True)
+    except KeyboardInterrupt:
+        typer.echo("ducf up: interrupted; every tier was stopped", err=True)
+        raise typer.Exit(130) from None
     print_summary(summary, out)
     if summary["exit_codes"].get("aggregator"):
         raise typer.Exit(summary["exit_codes"]["aggregator"])
