@@ -23,65 +23,67 @@ def state_dim(n_neighbors: int) -> int:
 
 @dataclass
 class CyberLane:
-    """Every ego's view of its cyber lane: arrays of shape (B, 4, K, 3K) over (ego, candidate).
+    """Every active ego's view of its cyber lane: arrays of shape (N, 3K) over (ego, candidate).
 
-    Candidates are the slots of ego's lane, then of its first-cross lane, then its second-cross lane.
+    Egos are the active slots in `np.nonzero(fleet.active)` order (`egos` holds those index arrays);
+    candidates are the slots of ego's lane, then of its first-cross lane, then its second-cross lane.
     """
 
+    egos: tuple[np.ndarray, np.ndarray, np.ndarray]  # (intersection, lane, slot) of each ego
     gap: np.ndarray  # projected candidate position − ego position (m); < 0 means ahead of ego
     valid: np.ndarray  # candidate exists, is not ego, and passed the optional arrival-time filter
-    velocity: np.ndarray  # candidate's (B, 4, 1, 3K) fields, broadcast over egos
+    velocity: np.ndarray  # candidates' own fields
     acceleration: np.ndarray
     last_action: np.ndarray
 
+    def ego_index(self, b: int, lane: int, slot: int) -> int:
+        """Row of the ego in slot (b, lane, slot)."""
+        hit = (self.egos[0] == b) & (self.egos[1] == lane) & (self.egos[2] == slot)
+        return int(np.nonzero(hit)[0][0])
+
 
 def _gather_sources(field: np.ndarray) -> np.ndarray:
-    """(B, 4, K) → (B, 4, 3K): for each ego lane, the field over its cyber-lane source lanes."""
+    """(B, 4, K) → (B·4, 3K): for each (intersection, ego lane), the field over its source lanes."""
     b, _, k = field.shape
-    return field[:, CYBER_LANE_SOURCES, :].reshape(b, 4, 3 * k)
+    return field[:, CYBER_LANE_SOURCES, :].reshape(b * 4, 3 * k)
 
 
 def cyber_lane(fleet: Fleet, offset: float, arrival_time_filter: float | None = None) -> CyberLane:
-    """Project every vehicle onto every ego's cyber lane."""
-    b, _, k = fleet.position.shape
-    shift = np.repeat(PROJECTION_SIGN * offset, k)  # (3K,)
-    projected = _gather_sources(fleet.position) + shift
-    cand_active = _gather_sources(fleet.active)
-    ego_pos = fleet.position[..., None]
-    gap = projected[:, :, None, :] - ego_pos
-    not_self = np.ones((k, 3 * k), dtype=bool)
-    not_self[:, :k] = ~np.eye(k, dtype=bool)
-    valid = cand_active[:, :, None, :] & fleet.active[..., None] & not_self
-    velocity = _gather_sources(fleet.velocity)[:, :, None, :]
+    """Project every vehicle onto every active ego's cyber lane."""
+    k = fleet.capacity
+    b, lane, slot = np.nonzero(fleet.active)
+    rows = b * 4 + lane
+    raw = _gather_sources(fleet.position)[rows]
+    ego_pos = fleet.position[b, lane, slot][:, None]
+    gap = raw + np.repeat(PROJECTION_SIGN * offset, k) - ego_pos
+    valid = _gather_sources(fleet.active)[rows]
+    valid[np.arange(slot.size), slot] = False  # ego itself
+    velocity = _gather_sources(fleet.velocity)[rows]
     if arrival_time_filter is not None:
-        ego_sign = np.repeat(EGO_CP_SIGN, k)
-        src_sign = np.repeat(SOURCE_CP_SIGN, k)
-        raw = _gather_sources(fleet.position)[:, :, None, :]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_ego = (ego_pos - ego_sign * offset) / fleet.velocity[..., None]
-            t_cand = (raw - src_sign * offset) / velocity
+            t_ego = (ego_pos - np.repeat(EGO_CP_SIGN, k) * offset) / fleet.velocity[b, lane, slot][:, None]
+            t_cand = (raw - np.repeat(SOURCE_CP_SIGN, k) * offset) / velocity
         crossing = np.repeat(np.array([False, True, True]), k)
         valid &= ~crossing | (np.abs(t_ego - t_cand) <= arrival_time_filter)
     return CyberLane(
+        egos=(b, lane, slot),
         gap=gap,
         valid=valid,
         velocity=velocity,
-        acceleration=_gather_sources(fleet.acceleration)[:, :, None, :],
-        last_action=_gather_sources(fleet.last_action)[:, :, None, :],
+        acceleration=_gather_sources(fleet.acceleration)[rows],
+        last_action=_gather_sources(fleet.last_action)[rows],
     )
 
 
 def cyber_lane_neighbors(view: CyberLane, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (B, 4, K, n) of the n candidates nearest to ego by |gap|, nearest first, and which exist."""
+    """Indices (N, n) of the n candidates nearest to each ego by |gap|, nearest first, and which exist."""
     distance = np.where(view.valid, np.abs(view.gap), np.inf)
     m = distance.shape[-1]
-    if m > n:
-        part = np.argpartition(distance, n - 1, axis=-1)[..., :n]
-    else:
-        part = np.broadcast_to(np.arange(m), distance.shape[:-1] + (m,))
-    order = np.argsort(np.take_along_axis(distance, part, axis=-1), axis=-1, kind="stable")
-    idx = np.take_along_axis(part, order, axis=-1)
-    found = np.isfinite(np.take_along_axis(distance, idx, axis=-1))
+    rows = np.arange(distance.shape[0])[:, None]
+    part = np.argpartition(distance, n - 1, axis=-1)[:, :n] if m > n else np.broadcast_to(np.arange(m), (distance.shape[0], m))
+    order = np.argsort(distance[rows, part], axis=-1, kind="stable")
+    idx = part[rows, order]
+    found = np.isfinite(distance[rows, idx])
     if m < n:  # fewer candidates than neighbours: pad with "absent"
         pad = n - m
         idx = np.concatenate([idx, np.zeros(idx.shape[:-1] + (pad,), dtype=idx.dtype)], axis=-1)
@@ -97,20 +99,23 @@ def cyber_lane_state(
     arrival_time_filter: float | None = None,
     view: CyberLane | None = None,
 ) -> np.ndarray:
-    """The state of every slot, (B, 4, K, 4·(1+n)) float32: ego [position, v, a, last action], then
-    per neighbour (nearest first) [gap, v, a, last action]; absent neighbours are [pad_gap, 0, 0, 0]."""
+    """The state of every active vehicle, (N, 4·(1+n)) float32 in `np.nonzero(fleet.active)` order: ego
+    [position, v, a, last action], then per neighbour (nearest first) [gap, v, a, last action]; absent
+    neighbours are [pad_gap, 0, 0, 0]."""
     view = view if view is not None else cyber_lane(fleet, offset, arrival_time_filter)
     idx, found = cyber_lane_neighbors(view, n_neighbors)
-    b, lanes, k, m = view.gap.shape
-    state = np.empty((b, lanes, k, 1 + n_neighbors, FEATURES_PER_VEHICLE), dtype=np.float32)
-    state[..., 0, :] = np.stack([fleet.position, fleet.velocity, fleet.acceleration, fleet.last_action], axis=-1)
-    state[..., 1:, 0] = np.take_along_axis(view.gap, idx, axis=-1)
-    # one gather of the candidates' own features: flat index (intersection·lane, candidate)
-    features = np.stack([view.velocity, view.acceleration, view.last_action], axis=-1).reshape(b * lanes * m, 3)
-    rows = (np.arange(b * lanes) * m).reshape(b, lanes, 1, 1)
-    state[..., 1:, 1:] = features[rows + idx]
-    state[..., 1:, :][~found] = (pad_gap, 0.0, 0.0, 0.0)
-    return state.reshape(b, lanes, k, FEATURES_PER_VEHICLE * (1 + n_neighbors))
+    n = idx.shape[0]
+    b, lane, slot = view.egos
+    state = np.empty((n, 1 + n_neighbors, FEATURES_PER_VEHICLE), dtype=np.float32)
+    state[:, 0, 0] = fleet.position[b, lane, slot]
+    state[:, 0, 1] = fleet.velocity[b, lane, slot]
+    state[:, 0, 2] = fleet.acceleration[b, lane, slot]
+    state[:, 0, 3] = fleet.last_action[b, lane, slot]
+    rows = np.arange(n)[:, None]
+    for j, field in enumerate((view.gap, view.velocity, view.acceleration, view.last_action)):
+        state[:, 1:, j] = field[rows, idx]
+    state[:, 1:][~found] = (pad_gap, 0.0, 0.0, 0.0)
+    return state.reshape(n, FEATURES_PER_VEHICLE * (1 + n_neighbors))
 
 
 @dataclass
@@ -132,10 +137,8 @@ def nearest_front_back(view: CyberLane, candidates: slice = slice(None)) -> Fron
     back_d = np.where(valid & (gap > 0), gap, np.inf)
     fi = np.argmin(front_d, axis=-1)[..., None]
     bi = np.argmin(back_d, axis=-1)[..., None]
-    shape = gap.shape
-
     def at(field: np.ndarray, i: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(np.broadcast_to(field[..., candidates], shape), i, axis=-1)[..., 0]
+        return np.take_along_axis(field[..., candidates], i, axis=-1)[..., 0]
 
     d_front = np.take_along_axis(front_d, fi, axis=-1)[..., 0]
     d_back = np.take_along_axis(back_d, bi, axis=-1)[..., 0]

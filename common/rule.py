@@ -50,18 +50,19 @@ def paper_rule(fleet: Fleet, world: WorldParams, rule: RuleParams, view: CyberLa
     """Eqs. 8–12 plus the authors' same-lane override near the entry."""
     view = view if view is not None else cyber_lane(fleet, world.conflict_offset, rule.arrival_time_filter)
     fb = nearest_front_back(view)
-    sv = safety_value(fb, fleet.velocity, rule)
-    action = sv / rule.eta
+    velocity, position = fleet.velocity[view.egos], fleet.position[view.egos]
+    action = safety_value(fb, velocity, rule) / rule.eta
     # Eq. 12 as DESIGN.md §3 reads it: made positive when the nearest vehicle is behind ego.
     action = np.where(fb.d_back < fb.d_front, np.abs(action), action)
     if rule.entry_override:
-        k = fleet.capacity
-        lane = nearest_front_back(view, slice(0, k))
+        lane = nearest_front_back(view, slice(0, fleet.capacity))
         threshold = (world.v_max - world.v_min) ** 2 / (4 * world.a_max) + 2.2
-        near_entry = fleet.position > rule.entry_zone
+        near_entry = position > rule.entry_zone
         action = np.where(near_entry & (lane.d_back < threshold), world.a_max, action)
         action = np.where(near_entry & (lane.d_front < threshold), world.a_min, action)
-    return np.clip(action, world.a_min, world.a_max)
+    out = np.zeros(fleet.position.shape)
+    out[view.egos] = np.clip(action, world.a_min, world.a_max)
+    return out
 
 
 # ----------------------------------------------------------------------------- default variant

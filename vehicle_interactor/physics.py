@@ -6,7 +6,7 @@ import numpy as np
 
 from common.config import WorldParams
 from common.fleet import Fleet
-from common.geometry import lane_xy
+from common.geometry import FIRST_CROSS, lane_xy
 
 
 def kinematics(
@@ -31,11 +31,23 @@ def vehicle_xy(fleet: Fleet, world: WorldParams) -> tuple[np.ndarray, np.ndarray
 
 
 def colliding(fleet: Fleet, world: WorldParams) -> np.ndarray:
-    """(B, 4, K) bool: vehicles whose centre is within collision_distance of another vehicle's centre."""
-    b, lanes, k = fleet.position.shape
-    x, y = vehicle_xy(fleet, world)
-    x, y, active = x.reshape(b, -1), y.reshape(b, -1), fleet.active.reshape(b, -1)
-    dist2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
-    close = (dist2 < world.collision_distance**2) & active[:, :, None] & active[:, None, :]
-    np.einsum("bii->bi", close)[...] = False  # a vehicle does not collide with itself
-    return close.any(axis=2).reshape(b, lanes, k)
+    """(B, 4, K) bool: vehicles whose centre is within collision_distance of another vehicle's centre.
+
+    Only two kinds of pair can be that close: two vehicles of one lane, and two vehicles of
+    perpendicular lanes both near the conflict point they share, where the distance is
+    sqrt(d_i² + d_k²) from their distances d to that point (opposite lanes are 2·offset apart).
+    """
+    d2 = world.collision_distance**2
+    p, active = fleet.position, fleet.active
+    k = p.shape[2]
+    same = (p[..., :, None] - p[..., None, :]) ** 2 < d2
+    same &= active[..., :, None] & active[..., None, :] & ~np.eye(k, dtype=bool)
+    hit = same.any(axis=3)
+    o = world.conflict_offset
+    for lane in range(p.shape[1]):  # each conflict point is exactly one lane's first
+        other = FIRST_CROSS[lane]
+        d_lane, d_other = p[:, lane] - o, p[:, other] + o
+        close = (d_lane[:, :, None] ** 2 + d_other[:, None, :] ** 2 < d2) & active[:, lane, :, None] & active[:, other, None, :]
+        hit[:, lane] |= close.any(axis=2)
+        hit[:, other] |= close.any(axis=1)
+    return hit

@@ -192,8 +192,7 @@ class World:
         a_model = None
         experience = None
         if needs_state:
-            state = cyber_lane_state(fleet, w.conflict_offset, self.config.state.n_neighbors, self.config.state.pad_gap, view=view)
-            flat_state = state[active]
+            flat_state = cyber_lane_state(fleet, w.conflict_offset, self.config.state.n_neighbors, self.config.state.pad_gap, view=view)
             if model is not None and flat_state.shape[0]:
                 a_model = np.zeros(active.shape)
                 a_model[active] = np.asarray(model(flat_state), dtype=float).reshape(-1)

@@ -18,7 +18,7 @@ def test_projection_keeps_distance_to_shared_conflict_point(lane, pos, which):
     fleet = fleet_from([(lane, 100.0, 10.0), (int(other), pos, 10.0)])
     view = cyber_lane(fleet, O)
     column = fleet.capacity * (1 if which == "first" else 2)  # slot 0 of that source lane
-    projected = view.gap[0, lane, 0, column] + 100.0
+    projected = view.gap[view.ego_index(0, lane, 0), column] + 100.0
     assert np.isclose(projected - ego_cp, pos - other_cp)
 
 
@@ -42,9 +42,10 @@ def test_neighbour_selection_equals_brute_force(seed):
     rng = np.random.default_rng(seed)
     fleet = random_fleet(rng, batch=2, capacity=4)
     state = cyber_lane_state(fleet, O, n_neighbors=5, pad_gap=200.0)
-    for b, lane, slot in zip(*np.nonzero(fleet.active)):
+    assert state.shape == (fleet.active.sum(), 24)
+    for row, (b, lane, slot) in enumerate(zip(*np.nonzero(fleet.active))):
         expected = brute_force_neighbors(fleet, b, lane, slot, 5)
-        s = state[b, lane, slot]
+        s = state[row]
         assert np.allclose(s[:2], [fleet.position[b, lane, slot], fleet.velocity[b, lane, slot]], atol=1e-4)
         gaps = s[4::4]
         for i in range(5):
@@ -57,8 +58,8 @@ def test_neighbour_selection_equals_brute_force(seed):
 def test_state_layout_by_hand():
     fleet = fleet_from([(0, 100.0, 10.0), (0, 90.0, 11.0), (2, 95.0, 12.0)])
     state = cyber_lane_state(fleet, O)
-    assert state.shape == (1, 4, 8, 24) and state.dtype == np.float32
-    ego = state[0, 0, 0]
+    assert state.shape == (3, 24) and state.dtype == np.float32
+    ego = state[0]  # N->S slot 0 comes first in nonzero order
     assert np.allclose(ego[:4], [100, 10, 0, 0])
     # nearest: E->W vehicle projected to 95 + 10 = 105 (gap +5), then the same-lane leader (gap −10)
     assert np.allclose(ego[4:8], [5, 12, 0, 0]) and np.allclose(ego[8:12], [-10, 11, 0, 0])
@@ -68,15 +69,15 @@ def test_state_layout_by_hand():
 def test_front_back_and_arrival_time_filter():
     fleet = fleet_from([(0, 100.0, 10.0), (0, 90.0, 10.0), (2, 95.0, 10.0)])
     fb = nearest_front_back(cyber_lane(fleet, O))
-    assert fb.d_front[0, 0, 0] == 10.0 and fb.d_back[0, 0, 0] == 5.0
+    assert fb.d_front[0] == 10.0 and fb.d_back[0] == 5.0
     # ego reaches its conflict point in 9.5 s, the E->W vehicle its in 10.0 s: filtered at 0.4 s
     filtered = nearest_front_back(cyber_lane(fleet, O, arrival_time_filter=0.4))
-    assert np.isinf(filtered.d_back[0, 0, 0])
+    assert np.isinf(filtered.d_back[0])
     kept = nearest_front_back(cyber_lane(fleet, O, arrival_time_filter=0.6))
-    assert kept.d_back[0, 0, 0] == 5.0
+    assert kept.d_back[0] == 5.0
 
 
 def test_neighbors_when_fewer_candidates_than_n():
     fleet = fleet_from([(0, 100.0, 10.0)], capacity=1)
     idx, found = cyber_lane_neighbors(cyber_lane(fleet, O), 5)
-    assert idx.shape == (1, 4, 1, 5) and not found.any()
+    assert idx.shape == (1, 5) and not found.any()
