@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated, Optional
-
-import typer
-
-from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, run_daemon, setup_logging
+from common.runtime import (
+    ConfigOpt, ConnectOpt, ConnectTimeoutOpt, LogJsonOpt, LogLevelOpt, SetOpt, StatsOpt, daemon_config, run_daemon, setup_logging,
+)
 
 
 def aggregator(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     connect: ConnectOpt = None,
-    stats: Annotated[Optional[Path], typer.Option(help="write the round history here (JSON) at exit")] = None,
-    connect_timeout: Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")] = None,
+    stats: StatsOpt = None,
+    connect_timeout: ConnectTimeoutOpt = None,
     log_json: LogJsonOpt = False,
     log_level: LogLevelOpt = "INFO",
 ) -> None:

@@ -33,6 +33,8 @@ ConnectOpt = Annotated[
     Optional[list[str]], typer.Option("--connect", envvar="DUCF_CONNECT", help="router endpoint(s), e.g. tcp/127.0.0.1:7447")
 ]
 LogJsonOpt = Annotated[bool, typer.Option("--log-json", help="one JSON object per log line")]
+StatsOpt = Annotated[Optional[Path], typer.Option(help="write the daemon's counters here (JSON) at exit")]
+ConnectTimeoutOpt = Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING …")]
 
 
@@ -80,6 +82,18 @@ def fail(message: str, code: int = EXIT_USAGE) -> None:
     """A one-line error on stderr and a meaningful exit code; never a traceback for bad input."""
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
+
+
+def check_intersection(intersection: str, density: float, allow_zero: bool) -> None:
+    """Exit 2 with a one-line error unless the id is a valid key segment and the density makes sense."""
+    from common.keys import check_id
+
+    try:
+        check_id(intersection, "intersection id")
+    except ValueError as exc:
+        fail(str(exc))
+    if not (density >= 0 if allow_zero else density > 0):
+        fail(f"--density must be {'≥' if allow_zero else '>'} 0 veh/lane/hour, got {density}")
 
 
 def daemon_config(config: Path | None, sets: list[str] | None, connect: list[str] | None) -> DUCFConfig:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, fail, run_daemon, setup_logging
+from common.runtime import (
+    ConfigOpt, ConnectOpt, ConnectTimeoutOpt, StatsOpt, LogJsonOpt, LogLevelOpt, SetOpt, check_intersection, daemon_config, run_daemon, setup_logging,
+)
 
 
 def trainer(
@@ -16,24 +17,18 @@ def trainer(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     connect: ConnectOpt = None,
-    stats: Annotated[Optional[Path], typer.Option(help="write counters and round updates here (JSON) at exit")] = None,
-    connect_timeout: Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")] = None,
+    stats: StatsOpt = None,
+    connect_timeout: ConnectTimeoutOpt = None,
     log_json: LogJsonOpt = False,
     log_level: LogLevelOpt = "INFO",
 ) -> None:
     """Store an intersection's experience, imitate the rule, and take part in federated rounds."""
     import torch
 
-    from common.keys import check_id
     from edge_trainer.daemon import EdgeTrainer
 
     setup_logging(log_json, log_level)
     cfg = daemon_config(config, set_, connect)
-    try:
-        check_id(intersection, "intersection id")
-    except ValueError as exc:
-        fail(str(exc))
-    if not density > 0:
-        fail(f"--density must be > 0 veh/lane/hour, got {density}")
+    check_intersection(intersection, density, allow_zero=False)
     torch.set_num_threads(1)
     run_daemon("trainer", cfg, lambda s, stop: EdgeTrainer(cfg, s, intersection, density, stop), stats, connect_timeout)

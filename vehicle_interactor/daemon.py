@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, decode, encode
+from common.codec import RejectCounter, encode
 from common.config import DUCFConfig
 from common.messages import Clock, EdgeMetrics, EdgeModel, Experience, Threshold
 from common.policy import NumpyPolicy

@@ -11,12 +11,7 @@ import typer
 
 from common.config import ConfigError, load_config
 from common.rule import MODES
-
-
-def fail(message: str) -> None:
-    """A one-line error and exit code 2: how every DUCF command rejects bad input."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+from common.runtime import fail
 
 
 def load_model(path: Path, hidden: int):
