@@ -67,6 +67,7 @@ class VehicleInteractor:
         self.model_version = 0
         self.threshold: float | None = None
         self.trained_sim_time = 0.0
+        self.trainer_seen = False
         self.sim_clock = 0.0  # simulated seconds over all episodes: the experience clock the trainer paces on
         self.step_count = 0
         self.episodes_done: list[dict] = []
@@ -95,6 +96,7 @@ class VehicleInteractor:
         with self._lock:
             self.threshold = msg.threshold
             self.trained_sim_time = max(self.trained_sim_time, msg.trained_sim_time)
+            self.trainer_seen = True
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -130,8 +132,9 @@ class VehicleInteractor:
                 return  # a cut-short episode has no comparable metrics
             with self._lock:
                 policy, version, threshold = self.policy, self.model_version, self.threshold
-            model = policy if vc.mode != "rule" else None
-            exp = world.step(vc.mode, model, want_experience=True)
+            # a model mode drives by the rule until the first model has arrived
+            mode = vc.mode if policy is not None else "rule"
+            exp = world.step(mode, policy if mode != "rule" else None, want_experience=True)
             if exp is not None and exp.state.shape[0]:
                 self.upload(exp, episode, policy, version, threshold)
             self.sim_clock += dt
@@ -151,12 +154,14 @@ class VehicleInteractor:
         self.session.put(keys.edge_clock(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def wait_for_trainer(self) -> bool:
-        """Flow control: hold while more than max_lead_s ahead of the trainer; False when stopping."""
+        """Flow control: hold until the trainer has announced itself, and while more than max_lead_s ahead
+        of it; False when stopping. max_lead_s = 0 runs free (and uploads even with no trainer listening)."""
         lead = self.cfg.learning.max_lead_s
         if lead <= 0:
             return not self.stop
         waited = 0
-        while self.sim_clock > self.trained_sim_time + lead:
+        # before the first threshold our trainer may not be subscribed yet: what we sent would be lost
+        while not self.trainer_seen or self.sim_clock > self.trained_sim_time + lead:
             if waited % 100 == 0:  # every 0.5 s: re-announce our clock (a trainer that joined late missed it)
                 self.publish_clock()
                 if waited:
@@ -168,8 +173,9 @@ class VehicleInteractor:
 
     def upload(self, exp, episode: int, policy: NumpyPolicy | None, version: int, threshold: float | None) -> None:
         losses = None
-        if policy is not None:
-            losses = (policy(exp.state).astype(np.float64) - exp.rule_action) ** 2
+        if policy is not None:  # the loss (π(s) − a_rule)² of Section IV; a model mode already ran π(s)
+            predicted = exp.model_action if exp.model_action is not None else policy(exp.state)
+            losses = (np.asarray(predicted, dtype=np.float64) - exp.rule_action) ** 2
         chosen = select_for_upload(losses, threshold)
         for j in range(exp.state.shape[0]):
             vid = f"e{episode}v{exp.vehicle_id[j]}"
