@@ -10,9 +10,9 @@ accepts only links whose client certificate its CA signed (``enable_mtls``), and
 CN             may
 =============  ===========================================================================
 vehicle-x      put ``ducf/edge/x/vehicle/*/experience``, x's batch, clock and metrics;
-               subscribe to / get x's model; subscribe to x's threshold;
+               subscribe to / get x's model and threshold;
                hold the token ``ducf/alive/vehicle/x``
-trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's model;
+trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's model and threshold;
                subscribe to x's experience (single and batched) and clock, and to the
                cloud round and model (and get them); hold ``ducf/alive/trainer/x``
 aggregator     the only one to put ``ducf/cloud/round`` and ``ducf/cloud/model`` and to
@@ -111,13 +111,13 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
             subscribe=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x),
                        keys.CLOUD_ROUND, keys.cloud_model()),
             query=(keys.CLOUD_ROUND, keys.cloud_model()),
-            serve=(keys.edge_model(x),),
+            serve=(keys.edge_model(x), keys.edge_threshold(x)),
             tokens=(keys.alive(keys.ROLE_ET, x),),
         )
         grants[vehicle_cn(x)] = Grant(
             publish=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)),
             subscribe=(keys.edge_model(x), keys.edge_threshold(x)),
-            query=(keys.edge_model(x),),
+            query=(keys.edge_model(x), keys.edge_threshold(x)),
             tokens=(keys.alive(keys.ROLE_VI, x),),
         )
     return grants

@@ -61,6 +61,7 @@ class EdgeTrainer:
         self.forfeited_steps = 0
         self.stored_at_exit = len(self.store)
         self._model_payload = self._model_message()
+        self._threshold_payload: bytes | None = None
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ wire inputs (Zenoh threads)
@@ -94,6 +95,10 @@ class EdgeTrainer:
     def on_model_query(self, query: zenoh.Query) -> None:
         query.reply(keys.edge_model(self.x), self._model_payload)
 
+    def on_threshold_query(self, query: zenoh.Query) -> None:
+        if self._threshold_payload is not None:
+            query.reply(keys.edge_threshold(self.x), self._threshold_payload)
+
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
         s, x = self.session, self.x
@@ -102,6 +107,7 @@ class EdgeTrainer:
             s.declare_subscriber(keys.edge_clock(x), self.on_clock),
             s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
             s.declare_queryable(keys.edge_model(x), self.on_model_query),
+            s.declare_queryable(keys.edge_threshold(x), self.on_threshold_query),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_ET, x))
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
@@ -238,7 +244,8 @@ class EdgeTrainer:
             trained_sim_time=self.covered,
             train_steps=self.trainer.step,
         )
-        self.session.put(keys.edge_threshold(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._threshold_payload = encode(msg)
+        self.session.put(keys.edge_threshold(self.x), self._threshold_payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def persist(self) -> None:
         for key, value in (("train_steps", self.trainer.step), ("covered_sim_time", self.covered),

@@ -106,9 +106,10 @@ class VehicleInteractor:
             s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload.to_bytes())),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))
-        payload = get_latest(s, keys.edge_model(x), timeout_s=2.0)
-        if payload is not None:
-            self.on_model(payload)
+        for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
+            payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
+            if payload is not None:
+                handle(payload)
         event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version)
         vc = self.cfg.vehicle
         episode = 0
