@@ -224,3 +224,35 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         event(logger, "stopped", daemon=name, signal=stop.signal, exit_code=code)
     if code:
         raise typer.Exit(code)
+
+
+IntersectionOpt = Annotated[str, typer.Option(help="intersection id, e.g. A")]
+DensityOpt = Annotated[float, typer.Option(help="veh/lane/hour (the trainer reports it as its Dₙ)")]
+
+
+def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool):
+    """The typer command of a per-intersection daemon (`ducf vehicle`, `ducf trainer`).
+
+    `build(cfg, session, stop, intersection, density)` makes the daemon; everything else — options,
+    logging, config, validation, the session and exit codes — is the same for both.
+    """
+
+    def command(
+        intersection: IntersectionOpt,
+        density: DensityOpt,
+        config: ConfigOpt = None,
+        set_: SetOpt = None,
+        connect: ConnectOpt = None,
+        stats: StatsOpt = None,
+        connect_timeout: ConnectTimeoutOpt = None,
+        log_json: LogJsonOpt = False,
+        log_level: LogLevelOpt = "INFO",
+    ) -> None:
+        setup_logging(log_json, log_level)
+        cfg = daemon_config(config, set_, connect)
+        check_intersection(intersection, density, allow_zero=allow_zero_density)
+        run_daemon(name, cfg, lambda s, stop: build(cfg, s, stop, intersection, density), stats, connect_timeout)
+
+    command.__name__ = name
+    command.__doc__ = summary
+    return command
