@@ -238,6 +238,7 @@ def run_up(
     resume: bool = False,
     evaluate_seconds: float = 120.0,
     evaluate_seeds: int = 3,
+    evaluate_densities: list[float] | None = None,
     progress: bool = True,
     keep_payloads: bool = False,
     watcher: TrafficWatcher | None = None,
@@ -291,7 +292,8 @@ def run_up(
         final = watcher.global_models[-1]
         summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
-            summary["evaluation"] = evaluate(cfg, final.weights, [d for _, d in intersections], evaluate_seconds, evaluate_seeds)
+            densities = evaluate_densities or [d for _, d in intersections]
+            summary["evaluation"] = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     event(log, "up_done", wall_s=summary["wall_s"], rounds=len(summary["rounds"]), summary=str(out / "summary.json"))
     return summary
