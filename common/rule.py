@@ -119,26 +119,25 @@ def plan_slots(
     return time, time <= latest
 
 
-def same_lane_bound(fleet: Fleet, world: WorldParams, rule: RuleParams) -> np.ndarray:
-    """Upper bound on acceleration behind the same-lane leader (IDM interaction term); +inf if none."""
-    gap = fleet.position[..., None, :] - fleet.position[..., :, None]  # leader − ego, (B,4,K,K)
-    k = fleet.capacity
-    valid = fleet.active[..., None, :] & fleet.active[..., :, None] & ~np.eye(k, dtype=bool)
-    ahead = np.where(valid & (gap < 0), -gap, np.inf)
-    li = np.argmin(ahead, axis=-1)[..., None]
-    d_front = np.take_along_axis(ahead, li, axis=-1)[..., 0]
-    v_lead = np.take_along_axis(np.broadcast_to(fleet.velocity[..., None, :], gap.shape), li, axis=-1)[..., 0]
-    v = fleet.velocity
-    s = np.maximum(d_front - world.vehicle_length, 0.1)
-    s_star = rule.follow_min_gap + np.maximum(
-        0.0, v * rule.follow_time_gap + v * (v - v_lead) / (2 * np.sqrt(world.a_max * -world.a_min))
-    )
+def same_lane_bound(fleet: Fleet, world: WorldParams, rule: RuleParams, view: CyberLane) -> np.ndarray:
+    """Upper bound on acceleration behind the same-lane leader (IDM's interaction term); +inf if none.
+
+    The leader is the nearest vehicle ahead among the cyber lane's own-lane candidates (its first K).
+    """
+    lane = nearest_front_back(view, slice(0, fleet.capacity))
+    v = fleet.velocity[view.egos]
+    s = np.maximum(lane.d_front - world.vehicle_length, 0.1)
     with np.errstate(invalid="ignore"):
+        s_star = rule.follow_min_gap + np.maximum(
+            0.0, v * rule.follow_time_gap + v * (v - lane.v_front) / (2 * np.sqrt(world.a_max * -world.a_min))
+        )
         bound = world.a_max * (1 - (s_star / s) ** 2)
-    return np.where(np.isfinite(d_front), bound, np.inf)
+    out = np.full(fleet.position.shape, np.inf)
+    out[view.egos] = np.where(np.isfinite(lane.d_front), bound, np.inf)
+    return out
 
 
-def reservation_rule(fleet: Fleet, now: float, world: WorldParams, rule: RuleParams) -> np.ndarray:
+def reservation_rule(fleet: Fleet, now: float, world: WorldParams, rule: RuleParams, view: CyberLane) -> np.ndarray:
     """Track each vehicle's reserved slot: reach its first conflict point at plan_time doing v_max.
 
     The planned profile from here is "cruise at v_c, then accelerate at comfort_accel to v_max",
@@ -160,7 +159,7 @@ def reservation_rule(fleet: Fleet, now: float, world: WorldParams, rule: RulePar
     command = rule.tracking_gain * (v_target - fleet.velocity) + feedforward
     step = rule.jerk_limit * world.dt
     command = np.clip(command, fleet.last_action - step, fleet.last_action + step)
-    command = np.minimum(command, same_lane_bound(fleet, world, rule))
+    command = np.minimum(command, same_lane_bound(fleet, world, rule, view))
     return np.clip(command, world.a_min, world.a_max)
 
 
@@ -169,9 +168,10 @@ def rule_action(
     fleet: Fleet, now: float, world: WorldParams, rule: RuleParams, view: CyberLane | None = None
 ) -> np.ndarray:
     """The expert's acceleration for every slot (values in inactive slots are meaningless)."""
+    view = view if view is not None else cyber_lane(fleet, world.conflict_offset, rule.arrival_time_filter)
     if rule.variant == "paper":
         return paper_rule(fleet, world, rule, view)
-    return reservation_rule(fleet, now, world, rule)
+    return reservation_rule(fleet, now, world, rule, view)
 
 
 def mix_actions(mode: str, rule_action_: np.ndarray | None, model_action: np.ndarray | None, epsilon: float) -> np.ndarray:

@@ -186,7 +186,7 @@ class World:
     def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> Experience | None:
         w, r = self.world, self.rule
         needs_state = want_experience or mode != "rule"
-        view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter) if needs_state or r.variant == "paper" else None
+        view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter)  # the rule and the state both read it
         a_rule = rule_action(fleet, now, w, r, view)
         active = fleet.active
         a_model = None
