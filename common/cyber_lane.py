@@ -23,18 +23,25 @@ def state_dim(n_neighbors: int) -> int:
 
 @dataclass
 class CyberLane:
-    """Every active ego's view of its cyber lane: arrays of shape (N, 3K) over (ego, candidate).
+    """Every active ego's view of its cyber lane, over (ego, candidate).
 
     Egos are the active slots in `np.nonzero(fleet.active)` order (`egos` holds those index arrays);
     candidates are the slots of ego's lane, then of its first-cross lane, then its second-cross lane.
+    `gap` and `valid` are (N, 3K); the candidates' own fields stay (B·4, 3K), one row per
+    (intersection, ego lane), and `pick` reads them for chosen candidates only.
     """
 
     egos: tuple[np.ndarray, np.ndarray, np.ndarray]  # (intersection, lane, slot) of each ego
+    rows: np.ndarray  # (N,) each ego's row in the (B·4, 3K) source fields
     gap: np.ndarray  # projected candidate position − ego position (m); < 0 means ahead of ego
     valid: np.ndarray  # candidate exists, is not ego, and passed the optional arrival-time filter
-    velocity: np.ndarray  # candidates' own fields
+    velocity: np.ndarray  # (B·4, 3K) candidates' own fields
     acceleration: np.ndarray
     last_action: np.ndarray
+
+    def pick(self, field: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """A source field at candidate indices idx of shape (N, …)."""
+        return field[self.rows.reshape((-1,) + (1,) * (idx.ndim - 1)), idx]
 
     def ego_index(self, b: int, lane: int, slot: int) -> int:
         """Row of the ego in slot (b, lane, slot)."""
@@ -53,41 +60,56 @@ def cyber_lane(fleet: Fleet, offset: float, arrival_time_filter: float | None = 
     k = fleet.capacity
     b, lane, slot = np.nonzero(fleet.active)
     rows = b * 4 + lane
-    raw = _gather_sources(fleet.position)[rows]
+    projected = _gather_sources(fleet.position) + np.repeat(PROJECTION_SIGN * offset, k)
     ego_pos = fleet.position[b, lane, slot][:, None]
-    gap = raw + np.repeat(PROJECTION_SIGN * offset, k) - ego_pos
+    gap = projected[rows] - ego_pos
     valid = _gather_sources(fleet.active)[rows]
     valid[np.arange(slot.size), slot] = False  # ego itself
-    velocity = _gather_sources(fleet.velocity)[rows]
+    velocity = _gather_sources(fleet.velocity)
     if arrival_time_filter is not None:
+        raw = projected[rows] - np.repeat(PROJECTION_SIGN * offset, k)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_ego = (ego_pos - np.repeat(EGO_CP_SIGN, k) * offset) / fleet.velocity[b, lane, slot][:, None]
-            t_cand = (raw - np.repeat(SOURCE_CP_SIGN, k) * offset) / velocity
+            t_cand = (raw - np.repeat(SOURCE_CP_SIGN, k) * offset) / velocity[rows]
         crossing = np.repeat(np.array([False, True, True]), k)
         valid &= ~crossing | (np.abs(t_ego - t_cand) <= arrival_time_filter)
     return CyberLane(
         egos=(b, lane, slot),
+        rows=rows,
         gap=gap,
         valid=valid,
         velocity=velocity,
-        acceleration=_gather_sources(fleet.acceleration)[rows],
-        last_action=_gather_sources(fleet.last_action)[rows],
+        acceleration=_gather_sources(fleet.acceleration),
+        last_action=_gather_sources(fleet.last_action),
     )
+
+
+def smallest_per_row(values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Column indices (rows, n) of the n smallest non-negative values of each row, smallest first, and
+    whether each is finite.
+
+    One plain sort of int64 keys: a non-negative float's bit pattern orders like the float, and the
+    column index rides in its lowest bits (a change of a few ulps). On short rows this is several
+    times faster than argpartition + argsort.
+    """
+    m = values.shape[1]
+    bits = max(1, (m - 1).bit_length())
+    keys = np.ascontiguousarray(values, dtype=np.float64).view(np.int64)
+    keys = ((keys >> bits) << bits) | np.arange(m, dtype=np.int64)
+    top = np.sort(keys, axis=1)[:, :n]
+    idx = top & ((1 << bits) - 1)
+    inf_key = (np.array(np.inf).view(np.int64) >> bits) << bits
+    return idx, ((top >> bits) << bits) < inf_key
 
 
 def cyber_lane_neighbors(view: CyberLane, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices (N, n) of the n candidates nearest to each ego by |gap|, nearest first, and which exist."""
     distance = np.where(view.valid, np.abs(view.gap), np.inf)
-    m = distance.shape[-1]
-    rows = np.arange(distance.shape[0])[:, None]
-    part = np.argpartition(distance, n - 1, axis=-1)[:, :n] if m > n else np.broadcast_to(np.arange(m), (distance.shape[0], m))
-    order = np.argsort(distance[rows, part], axis=-1, kind="stable")
-    idx = part[rows, order]
-    found = np.isfinite(distance[rows, idx])
-    if m < n:  # fewer candidates than neighbours: pad with "absent"
-        pad = n - m
-        idx = np.concatenate([idx, np.zeros(idx.shape[:-1] + (pad,), dtype=idx.dtype)], axis=-1)
-        found = np.concatenate([found, np.zeros(found.shape[:-1] + (pad,), dtype=bool)], axis=-1)
+    idx, found = smallest_per_row(distance, min(n, distance.shape[1]))
+    if idx.shape[1] < n:  # fewer candidates than neighbours: pad with "absent"
+        pad = n - idx.shape[1]
+        idx = np.concatenate([idx, np.zeros((idx.shape[0], pad), dtype=idx.dtype)], axis=1)
+        found = np.concatenate([found, np.zeros((found.shape[0], pad), dtype=bool)], axis=1)
     return idx, found
 
 
@@ -111,9 +133,9 @@ def cyber_lane_state(
     state[:, 0, 1] = fleet.velocity[b, lane, slot]
     state[:, 0, 2] = fleet.acceleration[b, lane, slot]
     state[:, 0, 3] = fleet.last_action[b, lane, slot]
-    rows = np.arange(n)[:, None]
-    for j, field in enumerate((view.gap, view.velocity, view.acceleration, view.last_action)):
-        state[:, 1:, j] = field[rows, idx]
+    state[:, 1:, 0] = np.take_along_axis(view.gap, idx, axis=1)
+    for j, field in enumerate((view.velocity, view.acceleration, view.last_action), start=1):
+        state[:, 1:, j] = view.pick(field, idx)
     state[:, 1:][~found] = (pad_gap, 0.0, 0.0, 0.0)
     return state.reshape(n, FEATURES_PER_VEHICLE * (1 + n_neighbors))
 
@@ -129,24 +151,30 @@ class FrontBack:
     a_front: np.ndarray
 
 
+def _nearest(view: CyberLane, distance: np.ndarray, offset: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise minimum of `distance` (inf = not a candidate) and the candidate index it sits at."""
+    i = np.argmin(distance, axis=1)
+    return distance[np.arange(i.size), i], i + offset
+
+
+def nearest_ahead(view: CyberLane, candidates: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to, and velocity of, the nearest cyber-lane vehicle ahead (gap ≤ 0); inf / NaN if none."""
+    gap, valid = view.gap[:, candidates], view.valid[:, candidates]
+    d, i = _nearest(view, np.where(valid & (gap <= 0), -gap, np.inf), candidates.start or 0)
+    return d, np.where(np.isfinite(d), view.pick(view.velocity, i), np.nan)
+
+
 def nearest_front_back(view: CyberLane, candidates: slice = slice(None)) -> FrontBack:
     """Front and back neighbours; `candidates` restricts the search (e.g. to ego's own lane)."""
-    gap = view.gap[..., candidates]
-    valid = view.valid[..., candidates]
-    front_d = np.where(valid & (gap <= 0), -gap, np.inf)
-    back_d = np.where(valid & (gap > 0), gap, np.inf)
-    fi = np.argmin(front_d, axis=-1)[..., None]
-    bi = np.argmin(back_d, axis=-1)[..., None]
-    def at(field: np.ndarray, i: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(field[..., candidates], i, axis=-1)[..., 0]
-
-    d_front = np.take_along_axis(front_d, fi, axis=-1)[..., 0]
-    d_back = np.take_along_axis(back_d, bi, axis=-1)[..., 0]
+    gap, valid = view.gap[:, candidates], view.valid[:, candidates]
+    offset = candidates.start or 0
+    d_front, fi = _nearest(view, np.where(valid & (gap <= 0), -gap, np.inf), offset)
+    d_back, bi = _nearest(view, np.where(valid & (gap > 0), gap, np.inf), offset)
     has_front, has_back = np.isfinite(d_front), np.isfinite(d_back)
     return FrontBack(
         d_front=d_front,
         d_back=d_back,
-        v_front=np.where(has_front, at(view.velocity, fi), np.nan),
-        v_back=np.where(has_back, at(view.velocity, bi), np.nan),
-        a_front=np.where(has_front, at(view.acceleration, fi), 0.0),
+        v_front=np.where(has_front, view.pick(view.velocity, fi), np.nan),
+        v_back=np.where(has_back, view.pick(view.velocity, bi), np.nan),
+        a_front=np.where(has_front, view.pick(view.acceleration, fi), 0.0),
     )

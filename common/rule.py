@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import RuleParams, WorldParams
-from common.cyber_lane import CyberLane, FrontBack, cyber_lane, nearest_front_back
+from common.cyber_lane import CyberLane, FrontBack, cyber_lane, nearest_ahead, nearest_front_back
 from common.fleet import Fleet
 from common.geometry import FIRST_CROSS, SECOND_CROSS
 
@@ -83,37 +83,38 @@ def latest_arrival(distance: float, v: float, a: float, v_min: float, v_max: flo
     return (v - v_min) / a + (v_max - v_min) / a + (distance - d_dec - d_acc) / v_min
 
 
-def reserved_times(fleet: Fleet, lane: int, world: WorldParams) -> tuple[np.ndarray, np.ndarray]:
-    """Crossing traffic's slots at lane's first and second conflict points, as (B, K) arrays (NaN = none)."""
+def reserved_times(fleet: Fleet, batch: np.ndarray, lanes: np.ndarray, world: WorldParams) -> tuple[np.ndarray, np.ndarray]:
+    """Crossing traffic's slots at each (batch, lane)'s first and second conflict points, (n, K) (NaN = none)."""
     crossing_time = 2 * world.conflict_offset / world.v_max  # first → second conflict point at v_max
-    at_first = fleet.plan_time[:, FIRST_CROSS[lane], :] + crossing_time  # their second conflict point
-    at_second = fleet.plan_time[:, SECOND_CROSS[lane], :]  # their first conflict point
+    at_first = fleet.plan_time[batch, FIRST_CROSS[lanes], :] + crossing_time  # their second conflict point
+    at_second = fleet.plan_time[batch, SECOND_CROSS[lanes], :]  # their first conflict point
     return at_first, at_second
 
 
 def plan_slots(
-    fleet: Fleet, lane: int, batch: np.ndarray, now: float, world: WorldParams, rule: RuleParams
+    fleet: Fleet, batch: np.ndarray, lanes: np.ndarray, now: float, world: WorldParams, rule: RuleParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Earliest feasible first-conflict-point time for a vehicle entering `lane` now at `batch` rows.
+    """Earliest feasible first-conflict-point time for a vehicle entering each (batch[i], lanes[i]) now.
 
     Returns (time, feasible); a vehicle whose slot would be later than it can arrive stays queued.
+    Entries on lanes that do not cross (N->S with S->N, E->W with W->E) can be booked together.
     """
     distance = world.lane_length - world.conflict_offset
     lower = now + earliest_arrival(distance, world.v_init, rule.comfort_accel, world.v_max) + rule.plan_margin
     latest = now + latest_arrival(distance, world.v_init, rule.comfort_accel, world.v_min, world.v_max)
     shift = 2 * world.conflict_offset / world.v_max
     sep = rule.slot_separation
-    at_first, at_second = (r[batch] for r in reserved_times(fleet, lane, world))
-    own = fleet.plan_time[batch, lane, :]
-    with np.errstate(all="ignore"):
-        lane_min = np.nanmax(np.where(np.isnan(own), -np.inf, own), axis=1, initial=-np.inf) + rule.lane_headway
+    at_first, at_second = reserved_times(fleet, batch, lanes, world)
+    own = fleet.plan_time[batch, lanes, :]
+    lane_min = np.max(np.where(np.isnan(own), -np.inf, own), axis=1, initial=-np.inf) + rule.lane_headway
     floor = np.maximum(lower, lane_min)
     candidates = np.concatenate([floor[:, None], at_first + sep, at_second - shift + sep], axis=1)
     candidates = np.where(np.isnan(candidates) | (candidates < floor[:, None]), np.inf, candidates)
     c = candidates[:, :, None]
     tol = 1e-9
-    clash_first = np.abs(c - at_first[:, None, :]) < sep - tol
-    clash_second = np.abs(c + shift - at_second[:, None, :]) < sep - tol
+    with np.errstate(invalid="ignore"):
+        clash_first = np.abs(c - at_first[:, None, :]) < sep - tol
+        clash_second = np.abs(c + shift - at_second[:, None, :]) < sep - tol
     ok = ~(clash_first | clash_second).any(axis=2) & np.isfinite(candidates)
     time = np.where(ok, candidates, np.inf).min(axis=1)
     return time, time <= latest
@@ -124,16 +125,16 @@ def same_lane_bound(fleet: Fleet, world: WorldParams, rule: RuleParams, view: Cy
 
     The leader is the nearest vehicle ahead among the cyber lane's own-lane candidates (its first K).
     """
-    lane = nearest_front_back(view, slice(0, fleet.capacity))
+    d_front, v_front = nearest_ahead(view, slice(0, fleet.capacity))
     v = fleet.velocity[view.egos]
-    s = np.maximum(lane.d_front - world.vehicle_length, 0.1)
+    s = np.maximum(d_front - world.vehicle_length, 0.1)
     with np.errstate(invalid="ignore"):
         s_star = rule.follow_min_gap + np.maximum(
-            0.0, v * rule.follow_time_gap + v * (v - lane.v_front) / (2 * np.sqrt(world.a_max * -world.a_min))
+            0.0, v * rule.follow_time_gap + v * (v - v_front) / (2 * np.sqrt(world.a_max * -world.a_min))
         )
         bound = world.a_max * (1 - (s_star / s) ** 2)
     out = np.full(fleet.position.shape, np.inf)
-    out[view.egos] = np.where(np.isfinite(lane.d_front), bound, np.inf)
+    out[view.egos] = np.where(np.isfinite(d_front), bound, np.inf)
     return out
 
 

@@ -40,14 +40,13 @@ def colliding(fleet: Fleet, world: WorldParams) -> np.ndarray:
     d2 = world.collision_distance**2
     p, active = fleet.position, fleet.active
     k = p.shape[2]
-    same = (p[..., :, None] - p[..., None, :]) ** 2 < d2
-    same &= active[..., :, None] & active[..., None, :] & ~np.eye(k, dtype=bool)
+    pair = active[..., :, None] & active[..., None, :]
+    same = ((p[..., :, None] - p[..., None, :]) ** 2 < d2) & pair & ~np.eye(k, dtype=bool)
     hit = same.any(axis=3)
     o = world.conflict_offset
-    for lane in range(p.shape[1]):  # each conflict point is exactly one lane's first
-        other = FIRST_CROSS[lane]
-        d_lane, d_other = p[:, lane] - o, p[:, other] + o
-        close = (d_lane[:, :, None] ** 2 + d_other[:, None, :] ** 2 < d2) & active[:, lane, :, None] & active[:, other, None, :]
-        hit[:, lane] |= close.any(axis=2)
-        hit[:, other] |= close.any(axis=1)
+    # every lane's first conflict point, against the lane that meets it there (at its −offset)
+    d_lane, d_other = p - o, p[:, FIRST_CROSS] + o
+    close = (d_lane[..., :, None] ** 2 + d_other[..., None, :] ** 2 < d2) & active[..., :, None] & active[:, FIRST_CROSS, None, :]
+    hit |= close.any(axis=3)
+    hit[:, FIRST_CROSS] |= close.any(axis=2)  # FIRST_CROSS is a permutation: no lane is written twice
     return hit

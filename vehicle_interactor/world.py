@@ -21,6 +21,7 @@ from vehicle_interactor.arrivals import ArrivalProcess
 from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
 
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
+NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other
 
 
 @dataclass
@@ -147,41 +148,45 @@ class World:
         if not waiting.any():
             return
         last = np.where(self.fleet.active, self.fleet.position, -np.inf).max(axis=2)
-        ready_all = waiting & (last <= w.lane_length - w.entry_gap)  # (B, 4); a lane's entry only sees its own lane
-        for lane in np.nonzero(ready_all.any(axis=0))[0]:  # lanes in order: later lanes see earlier bookings
-            fleet = self.fleet
-            bs = np.nonzero(ready_all[:, lane])[0]
-            plan = np.full(bs.size, np.nan)
-            if self.rule.variant == "default":
-                plan, feasible = plan_slots(fleet, lane, bs, now, w, self.rule)
-                bs, plan = bs[feasible], plan[feasible]
-                if bs.size == 0:
-                    continue
-            free = ~fleet.active[bs, lane]
-            if not free.any(axis=1).all():
-                self.fleet = fleet = fleet.grown(2 * fleet.capacity)
-                free = ~fleet.active[bs, lane]
-            slot = np.argmax(free, axis=1)
-            head = self.queue_head[bs, lane]
-            q = self.queue_time.shape[2]
-            for name, value in (
-                ("active", True),
-                ("position", w.lane_length),
-                ("velocity", w.v_init),
-                ("acceleration", 0.0),
-                ("last_action", 0.0),
-                ("vehicle_id", self.queue_id[bs, lane, head]),
-                ("arrival_time", self.queue_time[bs, lane, head]),
-                ("entry_time", now),
-                ("steps", 0),
-                ("jerk_sq_sum", 0.0),
-                ("collided", False),
-                ("plan_time", plan),
-            ):
-                getattr(fleet, name)[bs, lane, slot] = value
-            self.queue_head[bs, lane] = (head + 1) % q
-            self.queue_count[bs, lane] -= 1
-            count_entries(self.tally, np.bincount(bs, minlength=self.batch))
+        ready = waiting & (last <= w.lane_length - w.entry_gap)  # (B, 4); a lane's entry only sees its own lane
+        for group in NON_CROSSING_GROUPS:  # in order: the second group sees the first group's bookings
+            bs, which = np.nonzero(ready[:, group])
+            if bs.size:
+                self._admit(bs, np.asarray(group)[which], now)
+
+    def _admit(self, bs: np.ndarray, lanes: np.ndarray, now: float) -> None:
+        """Move the queue heads of (bs[i], lanes[i]) into free slots (lanes of one call never cross)."""
+        w, fleet = self.world, self.fleet
+        plan = np.full(bs.size, np.nan)
+        if self.rule.variant == "default":
+            plan, feasible = plan_slots(fleet, bs, lanes, now, w, self.rule)
+            bs, lanes, plan = bs[feasible], lanes[feasible], plan[feasible]
+            if bs.size == 0:
+                return
+        free = ~fleet.active[bs, lanes]
+        if not free.any(axis=1).all():
+            self.fleet = fleet = fleet.grown(2 * fleet.capacity)
+            free = ~fleet.active[bs, lanes]
+        slot = np.argmax(free, axis=1)
+        head = self.queue_head[bs, lanes]
+        for name, value in (
+            ("active", True),
+            ("position", w.lane_length),
+            ("velocity", w.v_init),
+            ("acceleration", 0.0),
+            ("last_action", 0.0),
+            ("vehicle_id", self.queue_id[bs, lanes, head]),
+            ("arrival_time", self.queue_time[bs, lanes, head]),
+            ("entry_time", now),
+            ("steps", 0),
+            ("jerk_sq_sum", 0.0),
+            ("collided", False),
+            ("plan_time", plan),
+        ):
+            getattr(fleet, name)[bs, lanes, slot] = value
+        self.queue_head[bs, lanes] = (head + 1) % self.queue_time.shape[2]
+        self.queue_count[bs, lanes] -= 1
+        count_entries(self.tally, np.bincount(bs, minlength=self.batch))
 
     def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> Experience | None:
         w, r = self.world, self.rule

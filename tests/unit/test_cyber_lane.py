@@ -81,3 +81,22 @@ def test_neighbors_when_fewer_candidates_than_n():
     fleet = fleet_from([(0, 100.0, 10.0)], capacity=1)
     idx, found = cyber_lane_neighbors(cyber_lane(fleet, O), 5)
     assert idx.shape == (1, 5) and not found.any()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(st.lists(st.one_of(st.floats(0, 1e4), st.just(float("inf"))), min_size=1, max_size=40), min_size=1, max_size=8),
+    n=st.integers(1, 6),
+)
+def test_smallest_per_row_equals_a_full_sort(rows, n):
+    from common.cyber_lane import smallest_per_row
+
+    width = max(len(r) for r in rows)
+    values = np.array([r + [float("inf")] * (width - len(r)) for r in rows])
+    n = min(n, width)
+    idx, found = smallest_per_row(values, n)
+    expected = np.sort(values, axis=1)[:, :n]
+    got = np.take_along_axis(values, idx, axis=1)
+    assert np.allclose(got, expected, rtol=1e-12) or np.array_equal(got, expected)
+    assert (found == np.isfinite(expected)).all()
+    assert all(len(set(r)) == n for r in idx.tolist())  # n distinct columns per row
