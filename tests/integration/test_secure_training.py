@@ -25,7 +25,7 @@ def test_tiers_train_over_mtls(tmp_path):
     subprocess.run(["bash", str(MAKE_CERTS), str(certs), "A", "B"], check=True, capture_output=True, timeout=60)
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     conf = write_secure_router_config(certs, endpoint, ["A", "B"])
-    sets = [*FAST, "federation.rounds=2", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
+    sets = [*FAST, "federation.rounds=2", "federation.expected_trainers=2", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
 
     def tls(cn: str) -> list[str]:
         return [arg for item in client_overrides(certs, cn) for arg in ("--set", item)]
