@@ -104,6 +104,8 @@ class CloudAggregator:
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_CA, "cloud"))
         event(log, "aggregator_started", strategy=self.strategy.name, rounds=fed.rounds,
               resume_round=self.next_round, resumed_from_checkpoint=self.resumed_from)
+        if self.resumed_from is not None:  # it may have been saved but not yet published when we stopped
+            s.put(keys.cloud_model(), encode(self.global_message(self.resumed_from)), congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             need = max(fed.expected_trainers, fed.quorum)
             if self.next_round < fed.rounds and not wait_until(lambda: len(self.alive_trainers) >= need, 1e9, self.stop):

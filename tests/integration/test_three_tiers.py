@@ -83,7 +83,7 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
     from common.zenoh_session import embedded_router, free_tcp_port
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    sets = [*FAST, "federation.rounds=5", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
+    sets = [*FAST, "federation.rounds=8", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
     watcher = TrafficWatcher(keep_payloads=True)
     with embedded_router([endpoint]) as router:
         sub = router.declare_subscriber("ducf/**", watcher)
@@ -105,7 +105,11 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
 
             wait_for(lambda: len(watcher.global_models) >= 2, 90, "round 1 to be aggregated")
             assert procs.stop("aggregator") == 0
-            last = max(g.round for g in watcher.global_models)
+            from cloud_aggregator.checkpoint import load_latest_checkpoint
+
+            last = load_latest_checkpoint(tmp_path / "ckpt").round  # what the stopped aggregator saved
+            assert last < 7, "all rounds finished before the aggregator could be stopped"
+            starts_before = len(watcher.round_starts)
             procs.start("aggregator", "aggregator")
             ca_log = tmp_path / "logs" / "aggregator.log"
             wait_for(lambda: len(log_events(ca_log, "aggregator_started")) == 2, 60, "the aggregator to restart")
@@ -114,8 +118,8 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
             assert procs.tiers["aggregator"].process.returncode == 0
             started = log_events(tmp_path / "logs" / "aggregator.log", "aggregator_started")
             assert int(started[1]["resume_round"]) == last + 1
-            resumed = [r.round for r in watcher.round_starts][-(5 - last - 1):]
-            assert resumed[0] == last + 1 and sorted({g.round for g in watcher.global_models}) == [0, 1, 2, 3, 4]
+            resumed = [r.round for r in watcher.round_starts[starts_before:]]
+            assert resumed[0] == last + 1 and sorted({g.round for g in watcher.global_models}) == list(range(8))
         finally:
             codes = procs.stop_all()
             sub.undeclare()
