@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from common.runtime import (
-    ConfigOpt, ConnectOpt, ConnectTimeoutOpt, LogJsonOpt, LogLevelOpt, SetOpt, StatsOpt, daemon_config, run_daemon, setup_logging,
+    ConfigOpt, ConnectOpt, ConnectTimeoutOpt, LogJsonOpt, LogLevelOpt, SetOpt, StatsOpt, serve,
 )
 
 
@@ -19,6 +19,4 @@ def aggregator(
     """Run federated rounds over the live edge trainers and publish the global model."""
     from cloud_aggregator.daemon import CloudAggregator
 
-    setup_logging(log_json, log_level)
-    cfg = daemon_config(config, set_, connect)
-    run_daemon("aggregator", cfg, lambda s, stop: CloudAggregator(cfg, s, stop), stats, connect_timeout)
+    serve("aggregator", CloudAggregator, config, set_, connect, stats, connect_timeout, log_json, log_level)

@@ -226,6 +226,18 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         raise typer.Exit(code)
 
 
+def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_json, log_level, check=None) -> None:
+    """A daemon command's whole body: logging, config, validation, then `run_daemon`.
+
+    `build(cfg, session, stop)` makes the daemon; `check()` validates command-line values (exit 2).
+    """
+    setup_logging(log_json, log_level)
+    cfg = daemon_config(config, set_, connect)
+    if check is not None:
+        check()
+    run_daemon(name, cfg, lambda s, stop: build(cfg, s, stop), stats, connect_timeout)
+
+
 IntersectionOpt = Annotated[str, typer.Option(help="intersection id, e.g. A")]
 DensityOpt = Annotated[float, typer.Option(help="veh/lane/hour (the trainer reports it as its Dₙ)")]
 
@@ -248,10 +260,9 @@ def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool
         log_json: LogJsonOpt = False,
         log_level: LogLevelOpt = "INFO",
     ) -> None:
-        setup_logging(log_json, log_level)
-        cfg = daemon_config(config, set_, connect)
-        check_intersection(intersection, density, allow_zero=allow_zero_density)
-        run_daemon(name, cfg, lambda s, stop: build(cfg, s, stop, intersection, density), stats, connect_timeout)
+        serve(name, lambda cfg, s, stop: build(cfg, s, stop, intersection, density), config, set_, connect, stats,
+              connect_timeout, log_json, log_level,
+              check=lambda: check_intersection(intersection, density, allow_zero=allow_zero_density))
 
     command.__name__ = name
     command.__doc__ = summary

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, encode, wire_to_arrays
+from common.codec import RejectCounter, encode, weights_to_wire, wire_to_arrays
 from common.config import DUCFConfig
 from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
 from common.policy import expected_shapes
@@ -223,8 +223,6 @@ class EdgeTrainer:
 
     # ------------------------------------------------------------------ outputs
     def _weights(self):
-        from common.codec import weights_to_wire
-
         return weights_to_wire(self.trainer.arrays())
 
     def _model_message(self) -> bytes:

@@ -95,12 +95,12 @@ class World:
         self._enter_vehicles(now)
         k = self.fleet.used_slots()
         experience = None
+        fleet = self.fleet.view(k)
         if k:
-            fleet = self.fleet.view(k)
             experience = self._act(fleet, now, mode, model, want_experience)
         self.step_index += 1
         if k:
-            self._collide_and_exit(self.fleet.view(k), self.time)
+            self._collide_and_exit(fleet, self.time)
         return experience
 
     def run(self, seconds: float, mode: str = "rule", model: Model | None = None) -> list[dict]:
