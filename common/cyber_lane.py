@@ -17,10 +17,6 @@ from common.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SO
 FEATURES_PER_VEHICLE = 4  # position (or gap), velocity, acceleration, last action
 
 
-def state_dim(n_neighbors: int) -> int:
-    return FEATURES_PER_VEHICLE * (1 + n_neighbors)
-
-
 @dataclass
 class CyberLane:
     """Every active ego's view of its cyber lane, over (ego, candidate).

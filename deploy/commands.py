@@ -11,8 +11,11 @@ from typing import Annotated, Optional
 import typer
 
 from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, event, fail, setup_logging
+from deploy.launcher import DEFAULT_INTERSECTIONS
 
 log = logging.getLogger("ducf.deploy")
+# the launcher's default fleet, spelled as the --intersections option takes it
+DEFAULT_INTERSECTIONS_TEXT = ",".join(f"{x}={d:g}" for x, d in DEFAULT_INTERSECTIONS)
 
 
 def parse_intersections(text: str) -> list[tuple[str, float]]:
@@ -34,7 +37,7 @@ def parse_intersections(text: str) -> list[tuple[str, float]]:
 
 
 def up(
-    intersections: Annotated[str, typer.Option(help="NAME=DENSITY,… (veh/lane/hour)")] = "A=300,B=900,C=1500,D=2100",
+    intersections: Annotated[str, typer.Option(help="NAME=DENSITY,… (veh/lane/hour)")] = DEFAULT_INTERSECTIONS_TEXT,
     rounds: Annotated[Optional[int], typer.Option(help="federated rounds (federation.rounds)")] = None,
     out: Annotated[Path, typer.Option(help="run directory: logs, stats, stores, checkpoints, summary.json")] = Path("runs/up"),
     resume: Annotated[bool, typer.Option(help="keep the stores and checkpoints already in --out")] = False,
