@@ -8,6 +8,12 @@ and the strategies differ only in γₙ: ``density`` is the paper's density-awar
 III-A, Eq. 6), ``uniform`` the paper's same-proportion baseline, ``samples`` FedAvg's dₙ/d (Eqs. 4–5).
 Eq. 6 as printed multiplies γₙ by dₙ/d as well; DESIGN.md §4 takes γₙ alone, so density weighting is
 not confounded with store sizes. η = 1 is plain weighted averaging; the authors' code uses η = 0.9.
+
+Weighted averages follow any one model as far as it strays, so a single faulty or hostile trainer can
+move the global model anywhere. Two robust targets replace Σₙ γₙ wₙ: ``median``, the coordinate-wise
+median, and ``trimmed_mean``, the coordinate-wise mean after dropping the ⌊β·N⌋ smallest and largest
+values. Independently of the strategy, an update norm bound first pulls each wₙ back to within that L2
+distance of w_r, so density weighting can be kept and still no update outweighs the bound.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 Arrays = Mapping[str, np.ndarray]
+TRIM_FRACTION = 0.2  # β of trimmed_mean unless told otherwise (federation.trim_fraction's default)
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,26 @@ def _check_like(reference: Arrays, other: Arrays, what: str) -> None:
             raise ValueError(f"{what}: weight {name!r} contains NaN or inf")
 
 
+def _check_models(arrays_list: Sequence[Arrays]) -> Arrays:
+    """The first model, once all are checked to share its names and shapes and to be finite."""
+    if len(arrays_list) == 0:
+        raise ValueError("cannot aggregate an empty list of models")
+    reference = arrays_list[0]
+    for i, arrays in enumerate(arrays_list):
+        _check_like(reference, arrays, f"model {i}")
+    return reference
+
+
+def _check_trim_fraction(trim_fraction: float) -> None:
+    if not (math.isfinite(trim_fraction) and 0 <= trim_fraction < 0.5):
+        raise ValueError(f"trim_fraction β must lie in [0, 0.5), got {trim_fraction}")
+
+
+def _check_norm_bound(bound: float | None) -> None:
+    if bound is not None and not (math.isfinite(bound) and bound > 0):
+        raise ValueError(f"update_norm_bound must be positive and finite (or None: off), got {bound}")
+
+
 def normalize(weights: Sequence[float]) -> np.ndarray:
     """Weights scaled to sum to 1; ValueError on an empty list, negative, non-finite or zero-sum weights."""
     w = np.asarray(weights, dtype=np.float64)
@@ -60,16 +87,54 @@ def normalize(weights: Sequence[float]) -> np.ndarray:
 
 def weighted_average(arrays_list: Sequence[Arrays], weights: Sequence[float]) -> dict[str, np.ndarray]:
     """Σₙ γₙ wₙ with γ = weights normalized to 1, computed in float64 and returned as float32."""
-    if len(arrays_list) == 0:
-        raise ValueError("cannot average an empty list of models")
+    reference = _check_models(arrays_list)
     if len(weights) != len(arrays_list):
         raise ValueError(f"{len(weights)} weights for {len(arrays_list)} models")
     gamma = normalize(weights)
-    reference = arrays_list[0]
-    for i, arrays in enumerate(arrays_list):
-        _check_like(reference, arrays, f"model {i}")
     return {name: sum(g * np.asarray(a[name], dtype=np.float64) for g, a in zip(gamma, arrays_list)).astype(np.float32)
             for name in reference}
+
+
+def _coordinate_wise(arrays_list: Sequence[Arrays], statistic) -> dict[str, np.ndarray]:
+    """``statistic`` of each weight over the models (axis 0 of their float64 stack), as float32."""
+    reference = _check_models(arrays_list)
+    return {name: statistic(np.stack([np.asarray(a[name], dtype=np.float64) for a in arrays_list]))
+            .astype(np.float32) for name in reference}
+
+
+def coordinate_median(arrays_list: Sequence[Arrays]) -> dict[str, np.ndarray]:
+    """Each coordinate's median over the models (the mean of the middle two for even N)."""
+    return _coordinate_wise(arrays_list, lambda stack: np.median(stack, axis=0))
+
+
+def trimmed_mean(arrays_list: Sequence[Arrays], trim_fraction: float) -> dict[str, np.ndarray]:
+    """Each coordinate's mean after dropping its k = ⌊β·N⌋ smallest and k largest values.
+
+    β < 0.5 always leaves at least one value. Too few models to trim (β·N < 1, e.g. N < 5 at β = 0.2)
+    gives k = 0: the plain mean, since dropping nothing is all a fraction of so few models allows.
+    """
+    _check_trim_fraction(trim_fraction)
+    n = len(arrays_list)
+    k = math.floor(trim_fraction * n + 1e-9)  # the slack keeps 0.29·100 = 28.999… at 29
+    return _coordinate_wise(arrays_list, lambda stack: np.sort(stack, axis=0)[k:n - k].mean(axis=0))
+
+
+def clip_updates(global_arrays: Arrays, arrays_list: Sequence[Arrays],
+                 bound: float) -> tuple[list[Arrays], list[bool]]:
+    """Each wₙ replaced by w + (wₙ − w)·min(1, bound/‖wₙ − w‖₂), the norm over all weights together,
+    so no single update can move the aggregate further than ``bound``; and which ones were shortened."""
+    _check_norm_bound(bound)
+    _check_like(global_arrays, global_arrays, "global model")
+    start = {n: np.asarray(w, dtype=np.float64) for n, w in global_arrays.items()}
+    out, clipped = [], []
+    for i, arrays in enumerate(arrays_list):
+        _check_like(global_arrays, arrays, f"model {i}")
+        delta = {n: np.asarray(arrays[n], dtype=np.float64) - w for n, w in start.items()}
+        norm = math.sqrt(sum(float(np.vdot(d, d)) for d in delta.values()))
+        clipped.append(norm > bound)
+        out.append({n: (w + delta[n] * (bound / norm)).astype(np.float32) for n, w in start.items()}
+                   if norm > bound else arrays)
+    return out, clipped
 
 
 def server_step(global_arrays: Arrays, target_arrays: Arrays, server_lr: float) -> dict[str, np.ndarray]:
@@ -88,9 +153,20 @@ def server_step(global_arrays: Arrays, target_arrays: Arrays, server_lr: float) 
 
 
 class Strategy:
-    """γₙ of a round's results, and the aggregation that uses them; subclasses define :meth:`raw_weights`."""
+    """γₙ of a round's results, and the aggregation that uses them; subclasses define :meth:`raw_weights`
+    and robust ones :meth:`target` as well.
+
+    With ``update_norm_bound`` set, every local model is first clipped to that L2 distance of the global
+    model (:func:`clip_updates`); :attr:`last_clipped` names the intersections the last
+    :meth:`aggregate_fit` clipped, for the aggregator to log.
+    """
 
     name: str = ""
+
+    def __init__(self, update_norm_bound: float | None = None) -> None:
+        _check_norm_bound(update_norm_bound)
+        self.update_norm_bound = update_norm_bound
+        self.last_clipped: list[str] = []
 
     def raw_weights(self, results: Sequence[FitResult]) -> np.ndarray:
         raise NotImplementedError
@@ -106,9 +182,18 @@ class Strategy:
 
     def aggregate_fit(self, global_arrays: Arrays, results: Sequence[FitResult],
                       server_lr: float) -> dict[str, np.ndarray]:
-        """The next global model: a server step from ``global_arrays`` towards Σₙ γₙ wₙ."""
-        target = weighted_average([r.arrays for r in results], self.weights(results))
-        return server_step(global_arrays, target, server_lr)
+        """The next global model: a server step from ``global_arrays`` towards :meth:`target` of the
+        (clipped, when a norm bound is set) local models."""
+        gamma = self.weights(results)
+        local, clipped = [r.arrays for r in results], [False] * len(results)
+        if self.update_norm_bound is not None:
+            local, clipped = clip_updates(global_arrays, local, self.update_norm_bound)
+        self.last_clipped = [r.intersection for r, c in zip(results, clipped) if c]
+        return server_step(global_arrays, self.target(local, gamma), server_lr)
+
+    def target(self, arrays_list: Sequence[Arrays], gamma: np.ndarray) -> dict[str, np.ndarray]:
+        """Where the server step heads: Σₙ γₙ wₙ."""
+        return weighted_average(arrays_list, gamma)
 
 
 class DensityStrategy(Strategy):
@@ -138,12 +223,47 @@ class SamplesStrategy(Strategy):
         return np.array([r.samples for r in results], dtype=np.float64)
 
 
-STRATEGIES: dict[str, type[Strategy]] = {s.name: s for s in (DensityStrategy, UniformStrategy, SamplesStrategy)}
+class MedianStrategy(UniformStrategy):
+    """Coordinate-wise median: moved by a minority of models only within the others' range.
+
+    :meth:`weights` stays the uniform 1/N, for logging only: no γₙ enters the median.
+    """
+
+    name = "median"
+
+    def target(self, arrays_list: Sequence[Arrays], gamma: np.ndarray) -> dict[str, np.ndarray]:
+        return coordinate_median(arrays_list)
 
 
-def make_strategy(name: str) -> Strategy:
-    """The strategy called ``name``; ValueError naming the choices otherwise."""
+class TrimmedMeanStrategy(UniformStrategy):
+    """Coordinate-wise mean without the ⌊β·N⌋ extremes at each end (:func:`trimmed_mean`).
+
+    :meth:`weights` stays the uniform 1/N, for logging only: which models count differs per coordinate.
+    """
+
+    name = "trimmed_mean"
+
+    def __init__(self, trim_fraction: float = TRIM_FRACTION, update_norm_bound: float | None = None) -> None:
+        _check_trim_fraction(trim_fraction)
+        super().__init__(update_norm_bound)
+        self.trim_fraction = trim_fraction
+
+    def target(self, arrays_list: Sequence[Arrays], gamma: np.ndarray) -> dict[str, np.ndarray]:
+        return trimmed_mean(arrays_list, self.trim_fraction)
+
+
+STRATEGIES: dict[str, type[Strategy]] = {s.name: s for s in (
+    DensityStrategy, UniformStrategy, SamplesStrategy, MedianStrategy, TrimmedMeanStrategy)}
+
+
+def make_strategy(name: str, *, trim_fraction: float = TRIM_FRACTION,
+                  update_norm_bound: float | None = None) -> Strategy:
+    """The strategy called ``name`` (``trim_fraction`` used by trimmed_mean only); ValueError naming the
+    choices otherwise, or on a trim fraction outside [0, 0.5) or a norm bound that is not positive."""
     try:
-        return STRATEGIES[name]()
+        cls = STRATEGIES[name]
     except KeyError:
         raise ValueError(f"unknown strategy {name!r}; choose one of {', '.join(STRATEGIES)}") from None
+    if issubclass(cls, TrimmedMeanStrategy):
+        return cls(trim_fraction, update_norm_bound)
+    return cls(update_norm_bound)

@@ -124,7 +124,13 @@ class VehicleParams(_Section):
 
 class FederationParams(_Section):
     rounds: int = Field(10, ge=1)
-    strategy: Literal["density", "uniform", "samples"] = "density"
+    strategy: Literal["density", "uniform", "samples", "median", "trimmed_mean"] = "density"
+    trim_fraction: float = Field(
+        0.2, ge=0, lt=0.5, description="β of trimmed_mean: ⌊β·N⌋ smallest and largest values dropped per coordinate"
+    )
+    update_norm_bound: float | None = Field(
+        None, gt=0, description="clip each local model's L2 distance to the global model to this before aggregating (None: off)"
+    )
     server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (DESIGN.md §4)")
     round_deadline_s: float = Field(60.0, gt=0)
     quorum: int = Field(1, ge=1, description="fewest updates a round may be aggregated from at its deadline")
