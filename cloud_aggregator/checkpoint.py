@@ -4,7 +4,8 @@ One file per round, ``round-{r:05d}.ducf``: a msgpack map with a schema version 
 in the wire form of :func:`common.codec.weights_to_wire` (float32 bytes + checksum) — never pickle, so
 loading a checkpoint runs no code. Files are written to a temporary name, fsynced and renamed, so a
 crash leaves either the old set or the new file complete; the newest ``keep`` are kept. Loading takes
-the newest file that reads and validates, logging and skipping any that do not.
+the newest file that reads and validates (weights within ``max_abs`` when given); a newer file that
+does not is renamed ``….quarantined`` (kept for inspection, never read again) and reported.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +30,7 @@ CHECKPOINT_SCHEMA = 1
 KEEP = 3
 _NAME = re.compile(r"^round-(\d+)\.ducf$")
 _TMP_SUFFIX = ".tmp"
+QUARANTINE_SUFFIX = ".quarantined"
 
 
 @dataclass
@@ -139,8 +141,10 @@ def read_checkpoint(path: str | Path,
 
 
 def load_latest_checkpoint(directory: str | Path,
-                           expected_shapes: Mapping[str, tuple[int, ...]] | None = None) -> Checkpoint | None:
-    """The newest readable checkpoint in ``directory``; unreadable newer ones are logged and skipped.
+                           expected_shapes: Mapping[str, tuple[int, ...]] | None = None,
+                           max_abs: float | None = None,
+                           on_quarantine: Callable[[Path, str], None] | None = None) -> Checkpoint | None:
+    """The newest usable checkpoint in ``directory``; unusable newer ones are quarantined and skipped.
 
     None when the directory is missing or holds no usable checkpoint.
     """
@@ -150,8 +154,13 @@ def load_latest_checkpoint(directory: str | Path,
     for _, path in _checkpoints(directory):
         try:
             checkpoint = read_checkpoint(path, expected_shapes)
+            if max_abs is not None and any(np.abs(a).max(initial=0.0) > max_abs for a in checkpoint.arrays.values()):
+                raise ValueError(f"{path}: weights exceed |w| ≤ {max_abs:g}")
         except ValueError as exc:
-            log.warning("skipping checkpoint: %s", exc)
+            log.warning("quarantining checkpoint: %s", exc)
+            path.replace(path.with_name(path.name + QUARANTINE_SUFFIX))
+            if on_quarantine is not None:
+                on_quarantine(path, str(exc))
             continue
         log.info("resuming from checkpoint %s (round %d)", path, checkpoint.round)
         return checkpoint

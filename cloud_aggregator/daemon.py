@@ -3,14 +3,25 @@
 Round r: publish RoundStart(r, global weights) → collect LocalUpdates from the live edge trainers →
 when all have arrived, or at the deadline with a quorum, aggregate with the configured strategy and the
 server step (DESIGN.md §4) → checkpoint → publish the GlobalModel. An update for another round is
-late: it is discarded and counted. After a restart it resumes at the round after its last checkpoint.
+not open: it is refused and counted. After a restart it resumes at the round after its last checkpoint.
+
+Rounds belong to one *run*: an id chosen at the aggregator's first start, kept in its checkpoint
+directory (``run_id``) and on every RoundStart, LocalUpdate and GlobalModel, so a resumed aggregator
+continues its run and a stale or forged update of another run is refused (docs/DESIGN-CHOICES.md,
+"Round protocol"). Updates are also refused, and counted per reason, when they fail
+:func:`common.validation.local_update_problem` or come from an intersection that is neither live nor
+expected in the round.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import re
+import secrets
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
@@ -20,6 +31,7 @@ from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes, make_policy, policy_arrays
 from common.runtime import StopFlag, event, wait_until
+from common.validation import Bounds, local_update_problem
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
 from cloud_aggregator.strategies import FitResult, make_strategy
 
@@ -30,24 +42,46 @@ class QuorumError(RuntimeError):
     """Rounds kept missing their quorum: too few edge trainers answered."""
 
 
+def load_or_create_run_id(directory: str | Path) -> str:
+    """The run id kept in ``directory/run_id``; a new random one (written atomically) when there is none
+    or it is unreadable, so a restart before the first checkpoint still continues the same run."""
+    path = Path(directory) / "run_id"
+    try:
+        text = path.read_text().strip()
+        if re.fullmatch(r"[0-9a-f]{16}", text):
+            return text
+        log.warning("run id file %s is unusable; starting a new run", path)
+    except OSError:
+        pass
+    run_id = secrets.token_hex(8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".run_id.{os.getpid()}.tmp")
+    tmp.write_text(run_id + "\n")
+    os.replace(tmp, path)
+    return run_id
+
+
 class CloudAggregator:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, stop: StopFlag):
         self.cfg, self.session, self.stop = cfg, session, stop
         fed = cfg.federation
-        self.strategy = make_strategy(fed.strategy)
+        self.strategy = make_strategy(fed.strategy, trim_fraction=fed.trim_fraction, update_norm_bound=fed.update_norm_bound)
+        self.bounds = Bounds.from_config(cfg)
+        self.run_id = load_or_create_run_id(fed.checkpoint_dir)
         self.shapes = expected_shapes(cfg.learning.hidden)
-        ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes)
+        self.rejects = RejectCounter(log)
+        ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes, self.bounds.max_weight_abs,
+                                      on_quarantine=lambda path, why: self.rejects.refuse("checkpoint", "quarantined", why))
         if ckpt is None:
             self.arrays = policy_arrays(make_policy(cfg.learning.seed, cfg.learning.hidden))
             self.next_round, self.version = 0, 0
         else:
             self.arrays, self.next_round, self.version = ckpt.arrays, ckpt.round + 1, ckpt.version
         self.resumed_from = None if ckpt is None else ckpt.round
-        self.rejects = RejectCounter(log)
         self.alive_trainers: set[str] = set()
+        self.expected: set[str] = set()  # the live trainers when the open round started
         self.results: dict[str, FitResult] = {}
         self.open_round: int | None = None
-        self.late = 0
         self.history: list[dict] = []
         self._lock = threading.Lock()
         self._round_payload: bytes | None = None
@@ -58,20 +92,23 @@ class CloudAggregator:
         if msg is None:
             return
         if keys.parse_cloud_update_key(sample.key_expr) != msg.intersection:
-            self.rejects.counts["update_key_mismatch"] += 1
-            return
+            return self.rejects.refuse("local_update", "key_mismatch", sample.key_expr)
         try:
             arrays = wire_to_arrays(msg.weights, self.shapes)
-        except ValueError as exc:
-            self.rejects.counts["local_update"] += 1
-            event(log, "update_rejected", logging.WARNING, intersection=msg.intersection, reason=str(exc))
-            return
+        except ValueError as exc:  # CodecError: wrong names or shapes
+            return self.rejects.refuse("local_update", getattr(exc, "reason", "wrong_shape"), exc)
+        problem = local_update_problem(self.bounds, msg, arrays)
+        if problem is None and msg.run_id != self.run_id:
+            problem = "other_run"
         with self._lock:
-            if msg.round != self.open_round:
-                self.late += 1
-                event(log, "late_update", logging.WARNING, intersection=msg.intersection, round=msg.round, open_round=self.open_round)
-                return
-            self.results[msg.intersection] = FitResult(msg.intersection, arrays, msg.density, msg.samples, msg.train_loss)
+            if problem is None and msg.round != self.open_round:
+                problem = "round_not_open"
+            if problem is None and msg.intersection not in self.alive_trainers | self.expected:
+                problem = "unknown_intersection"
+            if problem is None:
+                self.results[msg.intersection] = FitResult(msg.intersection, arrays, msg.density, msg.samples, msg.train_loss)
+        if problem is not None:
+            return self.rejects.refuse("local_update", problem, f"intersection={msg.intersection} round={msg.round}")
         event(log, "update_received", round=msg.round, intersection=msg.intersection, samples=msg.samples, train_loss=msg.train_loss)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
@@ -79,10 +116,12 @@ class CloudAggregator:
         if role != keys.ROLE_ET:
             return
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if sample.kind != zenoh.SampleKind.PUT:
+                self.alive_trainers.discard(node)
+            elif len(self.alive_trainers) < self.cfg.limits.max_trainers:
                 self.alive_trainers.add(node)
             else:
-                self.alive_trainers.discard(node)
+                self.rejects.refuse("alive", "too_many_trainers", node)
 
     def on_query(self, query: zenoh.Query) -> None:
         """Serves the newest global model on ducf/cloud/model and the open round on ducf/cloud/round."""
@@ -102,7 +141,7 @@ class CloudAggregator:
             s.declare_queryable(keys.CLOUD_ROUND, self.on_query),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_CA, "cloud"))
-        event(log, "aggregator_started", strategy=self.strategy.name, rounds=fed.rounds,
+        event(log, "aggregator_started", strategy=self.strategy.name, rounds=fed.rounds, run_id=self.run_id,
               resume_round=self.next_round, resumed_from_checkpoint=self.resumed_from)
         if self.resumed_from is not None:  # it may have been saved but not yet published when we stopped
             s.put(keys.cloud_model(), encode(self.global_message(self.resumed_from)), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -132,8 +171,8 @@ class CloudAggregator:
         fed = self.cfg.federation
         with self._lock:
             self.results, self.open_round = {}, r
-            expected = set(self.alive_trainers)
-        msg = RoundStart(round=r, weights=weights_to_wire(self.arrays), deadline_s=fed.round_deadline_s,
+            expected = self.expected = set(self.alive_trainers)
+        msg = RoundStart(run_id=self.run_id, round=r, weights=weights_to_wire(self.arrays), deadline_s=fed.round_deadline_s,
                          strategy=self.strategy.name, global_version=self.version)
         self._round_payload = encode(msg)
         self.session.put(keys.CLOUD_ROUND, self._round_payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -152,20 +191,24 @@ class CloudAggregator:
         self.arrays = self.strategy.aggregate_fit(self.arrays, results, fed.server_lr)
         self.version += 1
         save_checkpoint(fed.checkpoint_dir, Checkpoint(round=r, arrays=self.arrays, strategy=self.strategy.name,
-                                                       version=self.version, extra={"late_updates": self.late}))
+                                                       version=self.version, extra={"run_id": self.run_id}))
         self.session.put(keys.cloud_model(), encode(self.global_message(r)), congestion_control=zenoh.CongestionControl.BLOCK)
         record = {"round": r, "version": self.version, "updates": len(results),
                   "intersections": [x.intersection for x in results], "gammas": [float(g) for g in gammas],
                   "train_loss": {x.intersection: x.train_loss for x in results},
-                  "seconds": round(time.monotonic() - started, 3), "late_updates": self.late}
+                  "clipped": list(self.strategy.last_clipped),
+                  "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
         self.history.append(record)
         event(log, "round_aggregated", **record)
         return True
 
+    def refused_updates(self) -> int:
+        return sum(n for label, n in self.rejects.snapshot().items() if label.startswith("local_update:"))
+
     def global_message(self, r: int) -> GlobalModel:
-        return GlobalModel(round=r, version=self.version, weights=weights_to_wire(self.arrays), strategy=self.strategy.name)
+        return GlobalModel(run_id=self.run_id, round=r, version=self.version, weights=weights_to_wire(self.arrays), strategy=self.strategy.name)
 
     def stats(self) -> dict:
         return {"role": keys.ROLE_CA, "strategy": self.strategy.name, "next_round": self.next_round,
-                "version": self.version, "resumed_from": self.resumed_from, "late_updates": self.late,
-                "rounds": self.history, "rejected": dict(self.rejects.counts)}
+                "version": self.version, "resumed_from": self.resumed_from, "run_id": self.run_id,
+                "rounds": self.history, "rejected": self.rejects.snapshot()}

@@ -32,7 +32,11 @@ log = logging.getLogger(__name__)
 
 
 class CodecError(ValueError):
-    """A payload or weight set that cannot be used; the message says why in one line."""
+    """A payload or weight set that cannot be used; the message says why in one line, ``reason`` in a word."""
+
+    def __init__(self, message: str, reason: str = "schema") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 def encode(msg: Any) -> bytes:
@@ -47,7 +51,7 @@ def _as_bytes(payload: Any) -> bytes:
         return payload.to_bytes()
     if isinstance(payload, (bytes, bytearray, memoryview)):
         return bytes(payload)
-    raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
+    raise CodecError(f"payload must be bytes, got {type(payload).__name__}", "not_bytes")
 
 
 def _one_line(exc: ValidationError) -> str:
@@ -62,23 +66,23 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
     expected_types = expected if isinstance(expected, tuple) else (expected,)
     data = _as_bytes(payload)
     if len(data) > max_bytes:
-        raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+        raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes", "too_large")
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise CodecError(f"payload is not valid msgpack ({type(exc).__name__})") from None
+        raise CodecError(f"payload is not valid msgpack ({type(exc).__name__})", "not_msgpack") from None
     if not isinstance(obj, dict):
-        raise CodecError(f"payload is not a msgpack map (got {type(obj).__name__})")
+        raise CodecError(f"payload is not a msgpack map (got {type(obj).__name__})", "not_a_map")
     kind = obj.get("kind")
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        raise CodecError(f"unknown message kind {kind!r}")
+        raise CodecError(f"unknown message kind {kind!r}", "unknown_kind")
     if cls not in expected_types:
         names = ", ".join(t.model_fields["kind"].default for t in expected_types)
-        raise CodecError(f"unexpected message kind {kind!r} (expected {names})")
+        raise CodecError(f"unexpected message kind {kind!r} (expected {names})", "wrong_kind")
     version = obj.get("schema_version")
     if type(version) is not int or version != SCHEMA_VERSION:  # not bool, not float
-        raise CodecError(f"{kind}: unsupported schema_version {version!r} (expected {SCHEMA_VERSION})")
+        raise CodecError(f"{kind}: unsupported schema_version {version!r} (expected {SCHEMA_VERSION})", "schema_version")
     try:
         return cls.model_validate(obj, strict=True)
     except ValidationError as exc:
@@ -86,25 +90,43 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
 
 
 class RejectCounter:
-    """Decode-or-drop for daemons: counts refused payloads per label, logs the first of each (DESIGN.md §2)."""
+    """Decode-or-refuse for daemons: counts refusals per ``kind:reason``, logs the first of each (DESIGN.md §2).
+
+    Reasons are fixed codes (the codec's :attr:`CodecError.reason`, :mod:`common.validation`'s, a
+    daemon's own), never text a peer chose, so the counter stays small whatever arrives.
+    """
 
     def __init__(self, logger: logging.Logger | None = None) -> None:
         self.counts: Counter[str] = Counter()
         self._log = logger or log
         self._lock = threading.Lock()
 
-    def decode(self, payload: Any, expected: type[Msg] | tuple[type[Msg], ...], label: str, *,
+    def refuse(self, kind: str, reason: str, detail: object = "") -> None:
+        """Count one refused ``kind`` message for ``reason``; the first of each pair is logged with ``detail``."""
+        label = f"{kind}:{reason}"
+        with self._lock:
+            self.counts[label] += 1
+            first = self.counts[label] == 1
+        if first:
+            self._log.warning("refused %s message: %s%s (further ones are only counted)", kind, reason,
+                              f" ({detail})" if detail else "")
+
+    def decode(self, payload: Any, expected: type[Msg] | tuple[type[Msg], ...], kind: str, *,
                max_bytes: int = DEFAULT_MAX_BYTES) -> Msg | None:
-        """The message, or None after counting (and, the first time for ``label``, logging) why not."""
+        """The message, or None after counting (and, the first time for its reason, logging) why not."""
         try:
             return decode(payload, expected, max_bytes=max_bytes)
         except CodecError as exc:
-            with self._lock:
-                self.counts[label] += 1
-                first = self.counts[label] == 1
-            if first:
-                self._log.warning("dropped %s payload: %s (further ones are only counted)", label, exc)
+            self.refuse(kind, exc.reason, exc)
             return None
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(sorted(self.counts.items()))
 
 
 def weights_to_wire(arrays: Mapping[str, np.ndarray]) -> WireWeights:
@@ -123,10 +145,10 @@ def check_shapes(shapes: Mapping[str, tuple[int, ...]], expected: Mapping[str, t
     """CodecError unless the names match exactly and every shape equals its expected shape."""
     missing, extra = sorted(set(expected) - set(shapes)), sorted(set(shapes) - set(expected))
     if missing or extra:
-        raise CodecError(f"weight names differ: missing {missing}, unexpected {extra}")
+        raise CodecError(f"weight names differ: missing {missing}, unexpected {extra}", "wrong_shape")
     for name, shape in expected.items():
         if tuple(shapes[name]) != tuple(shape):
-            raise CodecError(f"weight {name!r} has shape {tuple(shapes[name])}, expected {tuple(shape)}")
+            raise CodecError(f"weight {name!r} has shape {tuple(shapes[name])}, expected {tuple(shape)}", "wrong_shape")
 
 
 def wire_to_arrays(wire: WireWeights,

@@ -156,6 +156,20 @@ class ZenohParams(_Section):
     tls_key: str | None = None
 
 
+class LimitsParams(_Section):
+    """What a received message may claim (docs/DESIGN-CHOICES.md, "Trust boundary"); physical limits come from [world]."""
+
+    max_density: float = Field(10_000.0, gt=0, description="largest Dₙ (veh/lane/hour) an update may report")
+    max_sim_time_s: float = Field(1e8, gt=0, description="largest simulated time any message may carry (s)")
+    max_weight_abs: float = Field(1e3, gt=0, description="largest |weight| a received model may hold")
+    max_round_step: int = Field(3, ge=1, description="a trainer joins rounds at most this far past the last it took part in")
+    max_deadline_s: float = Field(86_400.0, gt=0, description="longest round deadline a RoundStart may ask for (s)")
+    clock_slack_s: float = Field(5.0, ge=0, description="how far past trained time + max_lead_s a vehicle clock may run (s)")
+    max_inbox: int = Field(100_000, ge=1, description="experiences a trainer buffers between store writes; more are refused")
+    max_tracked_vehicles: int = Field(10_000, ge=1, description="vehicles a vehicle interactor keeps per-vehicle counters for")
+    max_trainers: int = Field(1024, ge=1, description="live trainers the aggregator tracks")
+
+
 class DUCFConfig(_Section):
     """Everything, by section; `episode_seconds` defaults to the simulated time one round trains on."""
 
@@ -167,6 +181,7 @@ class DUCFConfig(_Section):
     federation: FederationParams = FederationParams()
     store: StoreParams = StoreParams()
     zenoh: ZenohParams = ZenohParams()
+    limits: LimitsParams = LimitsParams()
 
     @property
     def episode_seconds(self) -> float:

@@ -17,7 +17,7 @@ from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Fie
 
 from common.keys import check_id
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: run ids on clocks and rounds (a fleet mixing versions is refused by the codec)
 STATE_DIM = 24
 _F32 = np.dtype("<f4")
 
@@ -112,6 +112,7 @@ States = Annotated[tuple[tuple[float, ...], ...], BeforeValidator(_states), Plai
 IntersectionId = Annotated[str, AfterValidator(lambda v: check_id(v, "intersection id"))]
 VehicleId = Annotated[str, AfterValidator(lambda v: check_id(v, "vehicle id"))]
 NonNeg = Annotated[float, Field(ge=0)]
+RunId = Annotated[str, Field(pattern=r"^[0-9a-f]{16}$")]  # one process run (a VI) or one aggregator run (rounds)
 Count = Annotated[int, Field(ge=0)]
 
 
@@ -120,7 +121,7 @@ Count = Annotated[int, Field(ge=0)]
 class Experience(_Wire):
     """One vehicle's (s, a_rule) at one step, with the loss it was selected on (None: no model yet)."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["experience"] = "experience"
     intersection: IntersectionId
     vehicle_id: VehicleId
@@ -137,7 +138,7 @@ class Experience(_Wire):
 class ExperienceBatch(_Wire):
     """The optional batched mode: the fields of n experiences as parallel arrays."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["experience_batch"] = "experience_batch"
     intersection: IntersectionId
     vehicle_ids: tuple[VehicleId, ...]
@@ -161,7 +162,7 @@ class ExperienceBatch(_Wire):
 
 
 class EdgeModel(_Wire):
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["edge_model"] = "edge_model"
     intersection: IntersectionId
     version: Count
@@ -171,7 +172,7 @@ class EdgeModel(_Wire):
 class Threshold(_Wire):
     """Loss threshold Th of Eq. 13 (None: upload everything) for vehicles of one intersection."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["threshold"] = "threshold"
     intersection: IntersectionId
     threshold: NonNeg | None
@@ -184,9 +185,10 @@ class Threshold(_Wire):
 class Clock(_Wire):
     """VI → ET, about once a simulated second: how far the interactor's world has run, and its counters."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["clock"] = "clock"
     intersection: IntersectionId
+    run_id: RunId  # new at every interactor start: its clock may restart only with a new run id
     sim_time: NonNeg
     generated: Count
     uploaded: Count
@@ -195,7 +197,7 @@ class Clock(_Wire):
 class EdgeMetrics(_Wire):
     """Per-episode figures of one intersection (Section V-B) and its upload counters."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["edge_metrics"] = "edge_metrics"
     intersection: IntersectionId
     episode: Count
@@ -215,8 +217,9 @@ class EdgeMetrics(_Wire):
 
 
 class RoundStart(_Wire):
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["round_start"] = "round_start"
+    run_id: RunId  # the aggregator run the round belongs to
     round: Count
     weights: WireWeights
     deadline_s: Annotated[float, Field(gt=0)]
@@ -225,8 +228,9 @@ class RoundStart(_Wire):
 
 
 class LocalUpdate(_Wire):
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["local_update"] = "local_update"
+    run_id: RunId  # the aggregator run the round belongs to
     round: Count
     intersection: IntersectionId
     weights: WireWeights
@@ -237,8 +241,9 @@ class LocalUpdate(_Wire):
 
 
 class GlobalModel(_Wire):
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["global_model"] = "global_model"
+    run_id: RunId  # the aggregator run the round belongs to
     round: Count
     version: Count
     weights: WireWeights

@@ -8,12 +8,19 @@ vehicles' clock, so results do not depend on CPU speed. Steps are taken only ins
 ends after ``federation.local_steps`` steps with a LocalUpdate to the aggregator. The simulated time its
 steps stand for (``trained_sim_time``) rides on every Threshold, and the vehicles hold back when they
 run too far ahead of it.
+
+Trust boundary: every input is decoded by the codec, checked by :mod:`common.validation` and by the
+stateful rules here (a vehicle clock that runs backwards without a new run id, or past what this
+trainer has trained plus the allowed lead; rounds of another aggregator run or too far from the last
+one taken part in), and refused and counted per kind and reason when it fails (docs/DESIGN-CHOICES.md,
+"Round protocol").
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from pathlib import Path
 
@@ -26,12 +33,15 @@ from common.config import DUCFConfig
 from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
+from common.validation import Bounds, clock_problem, experience_problem, round_start_problem
 from common.zenoh_session import get_latest
+from cloud_aggregator.strategies import STRATEGIES
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
 log = logging.getLogger("ducf.trainer")
 STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
+RUN_LOOKUP_EVERY_S = 1.0  # at most one query for the aggregator's run per second, whatever arrives
 
 
 class EdgeTrainer:
@@ -39,16 +49,21 @@ class EdgeTrainer:
         if density <= 0:
             raise ValueError(f"density must be > 0, got {density}")
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
-        self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records)
+        self.bounds = Bounds.from_config(cfg)
+        self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records, self.bounds)
         self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
-        self.trainer.step = int(self.store.get_meta("train_steps", 0))
-        self.covered = float(self.store.get_meta("covered_sim_time", 0.0))  # sim seconds our steps stand for
-        self.version = int(self.store.get_meta("model_version", 0))
-        self.last_round = int(self.store.get_meta("last_round", -1))
+        meta = self.store.get_meta
+        count_ok = lambda v: type(v) is int and 0 <= v <= 2**40  # noqa: E731
+        self.trainer.step = meta("train_steps", 0, count_ok)
+        self.covered = float(meta("covered_sim_time", 0.0, lambda v: type(v) in (int, float) and 0 <= v <= self.bounds.max_sim_time))
+        self.version = meta("model_version", 0, count_ok)
+        self.last_round = meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= 2**40)
+        self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log)
         self.inbox: deque[Experience] = deque()
         self.clock = 0.0
+        self.clock_run: str | None = None  # run id of the vehicle interactor whose clock we follow
         self.vehicle_counts = {"generated": 0, "uploaded": 0}
         self.pending_round: RoundStart | None = None
         self.round: RoundStart | None = None
@@ -63,6 +78,8 @@ class EdgeTrainer:
         self._model_payload = self._model_message()
         self._threshold_payload: bytes | None = None
         self._lock = threading.Lock()
+        self._run_lookup_due = True  # ask the aggregator which run it is in: at start and when it (re)appears
+        self._last_lookup = -RUN_LOOKUP_EVERY_S
 
     # ------------------------------------------------------------------ wire inputs (Zenoh threads)
     def on_experience(self, sample: zenoh.Sample) -> None:
@@ -71,26 +88,72 @@ class EdgeTrainer:
         if msg is None:
             return
         if msg.intersection != self.x or keys.parse_experience_key(sample.key_expr)[1] != msg.vehicle_id:
-            self.rejects.counts["experience_key_mismatch"] += 1
-            return
+            return self.rejects.refuse("experience", "key_mismatch", sample.key_expr)
+        problem = experience_problem(self.bounds, msg)
+        if problem is None and len(self.inbox) >= self.cfg.limits.max_inbox:
+            problem = "inbox_full"
+        if problem is not None:
+            return self.rejects.refuse("experience", problem)
         self.bytes_received += len(payload)
         self.inbox.append(msg)
 
     def on_clock(self, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(sample.payload.to_bytes(), Clock, "clock")
-        if msg is not None and msg.intersection == self.x:
-            self.clock = msg.sim_time
-            self.vehicle_counts = {"generated": msg.generated, "uploaded": msg.uploaded}
+        if msg is None:
+            return
+        problem = "wrong_intersection" if msg.intersection != self.x else clock_problem(self.bounds, msg)
+        lead = self.cfg.learning.max_lead_s
+        if problem is None and msg.run_id == self.clock_run and msg.sim_time < self.clock:
+            problem = "clock_backwards"  # a restart is announced by a new run id
+        if problem is None and lead > 0 and msg.sim_time > self.covered + lead + self.cfg.limits.clock_slack_s:
+            problem = "clock_ahead_of_training"  # vehicles never run further ahead of our steps than that
+        if problem is not None:
+            return self.rejects.refuse("clock", problem, f"sim_time={msg.sim_time:.6g}")
+        if msg.run_id != self.clock_run:
+            event(log, "vehicle_run_seen", vehicle_run=msg.run_id, sim_time=msg.sim_time, previous_run=self.clock_run)
+        self.clock, self.clock_run = msg.sim_time, msg.run_id
+        self.vehicle_counts = {"generated": msg.generated, "uploaded": msg.uploaded}
 
-    def on_round(self, payload: bytes) -> None:
+    def on_round(self, payload: bytes, looked_up: bool = False) -> None:
+        """A RoundStart, pushed or (``looked_up``) the reply to our own query of the aggregator's open round.
+
+        Pushed rounds must belong to our run and lie within ``limits.max_round_step`` of the last round we
+        took part in. A pushed round of another run is refused and makes us ask the aggregator; its
+        reply is the one way to join a run (a fresh aggregator's, or one that went on while we were down).
+        """
         msg = self.rejects.decode(payload, RoundStart, "round_start")
         if msg is None:
             return
+        try:
+            arrays = wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden))
+        except ValueError as exc:  # CodecError: a wrong-shaped global model
+            return self.rejects.refuse("round_start", getattr(exc, "reason", "wrong_shape"), exc)
+        problem = round_start_problem(self.bounds, msg, arrays, set(STRATEGIES))
+        if problem is None and not looked_up and msg.run_id != self.run_id:
+            self._run_lookup_due = True
+            if self.run_id is None:
+                return  # not in any run yet: the lookup will join the aggregator's
+            problem = "other_run"
         with self._lock:
-            # an idle trainer also redoes its last round: the aggregator re-runs a round it lost
-            fresh = msg.round > self.round.round if self.round is not None else msg.round >= self.last_round
-            if fresh:
-                self.pending_round = msg
+            if problem is None and not looked_up and not (
+                    self.last_round <= msg.round <= self.last_round + self.cfg.limits.max_round_step):
+                problem = "round_out_of_step"
+            if problem is None:
+                if msg.run_id != self.run_id:  # joining a run: its rounds count from scratch
+                    event(log, "run_joined", run_id=msg.run_id, previous_run=self.run_id, round=msg.round)
+                    self.run_id, self.last_round = msg.run_id, -1
+                    self.round = None
+                    self.persist()
+                # an idle trainer also redoes its last round: the aggregator re-runs a round it lost
+                fresh = msg.round > self.round.round if self.round is not None else msg.round >= self.last_round
+                if fresh:
+                    self.pending_round = msg
+        if problem is not None:
+            self.rejects.refuse("round_start", problem, f"round={msg.round}")
+
+    def on_aggregator_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._run_lookup_due = True
 
     def on_model_query(self, query: zenoh.Query) -> None:
         query.reply(keys.edge_model(self.x), self._model_payload)
@@ -108,19 +171,19 @@ class EdgeTrainer:
             s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
             s.declare_queryable(keys.edge_model(x), self.on_model_query),
             s.declare_queryable(keys.edge_threshold(x), self.on_threshold_query),
+            s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive, history=True),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_ET, x))
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
               train_steps=self.trainer.step, last_round=self.last_round)
-        current = get_latest(s, keys.CLOUD_ROUND, timeout_s=1.0)
-        if current is not None:
-            self.on_round(current)
+        self.look_up_run(timeout_s=1.0)
         self.publish_model()
         self.publish_threshold()
         try:
             idle = 0
             while not self.stop:
                 self.drain_inbox()
+                self.look_up_run()
                 self.maybe_start_round()
                 if self.train_chunk():
                     idle = 0
@@ -153,17 +216,22 @@ class EdgeTrainer:
         )
         self.received += len(batch)
 
+    def look_up_run(self, timeout_s: float = 0.2) -> None:
+        """Ask the aggregator for its open round (and so its run) when due, at most once a second."""
+        now = time.monotonic()
+        if not self._run_lookup_due or now - self._last_lookup < RUN_LOOKUP_EVERY_S:
+            return
+        self._run_lookup_due, self._last_lookup = False, now
+        payload = get_latest(self.session, keys.CLOUD_ROUND, timeout_s=timeout_s)
+        if payload is not None:
+            self.on_round(payload, looked_up=True)
+
     def maybe_start_round(self) -> None:
         with self._lock:
             msg, self.pending_round = self.pending_round, None
         if msg is None:
             return
-        try:
-            self.trainer.load_arrays(wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden)))
-        except ValueError as exc:  # CodecError is a ValueError: a wrong-shaped or non-finite global model
-            self.rejects.counts["round_start"] += 1
-            event(log, "round_rejected", logging.WARNING, round=msg.round, reason=str(exc))
-            return
+        self.trainer.load_arrays(wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden)))  # checked on receipt
         if self.round is not None:
             event(log, "round_abandoned", logging.WARNING, round=self.round.round, steps=self.round_steps)
         self.round, self.round_steps, self.round_losses = msg, 0, []
@@ -183,6 +251,7 @@ class EdgeTrainer:
         if len(self.store) < batch:  # too little experience yet: these steps are forfeited, time moves on
             self.forfeited_steps += todo
             self.covered += todo / rate
+            self.persist()
             self.publish_threshold()
             return True
         for _ in range(todo):
@@ -195,6 +264,7 @@ class EdgeTrainer:
         self.covered += todo / rate
         if self.trainer.step % self.cfg.learning.publish_every < todo:
             self.publish_model()
+        self.persist()  # before Th announces the progress: a restart never claims less than the vehicles saw
         self.publish_threshold()
         if self.round_steps >= self.cfg.federation.local_steps:
             self.finish_round()
@@ -204,6 +274,7 @@ class EdgeTrainer:
         r = self.round
         train_loss = float(np.mean(self.round_losses)) if self.round_losses else 0.0
         msg = LocalUpdate(
+            run_id=r.run_id,
             round=r.round,
             intersection=self.x,
             weights=self._weights(),
@@ -246,9 +317,8 @@ class EdgeTrainer:
         self.session.put(keys.edge_threshold(self.x), self._threshold_payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def persist(self) -> None:
-        for key, value in (("train_steps", self.trainer.step), ("covered_sim_time", self.covered),
-                           ("model_version", self.version), ("last_round", self.last_round)):
-            self.store.set_meta(key, value)
+        self.store.set_meta_many({"train_steps": self.trainer.step, "covered_sim_time": self.covered,
+                                  "model_version": self.version, "last_round": self.last_round, "run_id": self.run_id})
 
     def stats(self) -> dict:
         return {
@@ -264,5 +334,7 @@ class EdgeTrainer:
             "last_round": self.last_round,
             "updates": self.updates_sent,
             "vehicle_counts": self.vehicle_counts,
-            "rejected": dict(self.rejects.counts),
+            "run_id": self.run_id,
+            "rejected": self.rejects.snapshot(),
+            "quarantined": dict(self.store.quarantined),
         }

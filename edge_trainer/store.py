@@ -10,6 +10,11 @@ The mirror is a ring buffer that grows by doubling up to ``max_records``; logica
 oldest record, so the same contents and the same generator give the same sample before and after a
 restart. One lock guards the connection and the mirror: a Zenoh callback thread may add while the
 training loop samples. One process owns a file (the mirror assumes nobody else writes it).
+
+Given :class:`common.validation.Bounds`, the store is a second trust boundary: :meth:`add` refuses any
+row that fails :func:`~common.validation.experience_row_problems`, and opening a file moves every row
+that fails it (a file written by an older build, edited by hand, or damaged) into a ``quarantine``
+table, counted in :attr:`quarantined`, so a restarted trainer never trains on it.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from common.messages import STATE_DIM
+from common.validation import ROW_REASONS, Bounds, experience_row_problems
 
 log = logging.getLogger(__name__)
 _F32 = np.dtype("<f4")
@@ -41,6 +47,9 @@ CREATE TABLE IF NOT EXISTS experience (
     loss REAL
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS quarantine (
+    id INTEGER PRIMARY KEY, vehicle, sim_time, state, action, loss, reason TEXT NOT NULL
+);
 """
 
 
@@ -57,11 +66,13 @@ def _column(name: str, values: Any, n: int) -> np.ndarray:
 class ExperienceStore:
     """Persistent, size-bounded store of (vehicle, sim time, state, rule action, selection loss)."""
 
-    def __init__(self, path: str | Path, max_records: int) -> None:
+    def __init__(self, path: str | Path, max_records: int, bounds: Bounds | None = None) -> None:
         if max_records < 1:
             raise ValueError(f"max_records must be at least 1, got {max_records}")
         self.path = Path(path)
         self.max_records = int(max_records)
+        self.bounds = bounds
+        self.quarantined: dict[str, int] = {}  # reason → rows moved aside when this file was opened
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         # isolation_level=None: autocommit, transactions are explicit (BEGIN … COMMIT) below.
@@ -78,21 +89,55 @@ class ExperienceStore:
     # ------------------------------------------------------------------------------- open / close
 
     def _load(self) -> None:
-        """Trim to the bound (it may have been lowered since) and fill the mirror from the file."""
+        """Quarantine what fails validation, trim to the bound (it may have been lowered since), fill the mirror."""
         with self._lock, self._transaction():
+            self._quarantine_invalid()
             (count,) = self._db.execute("SELECT count(*) FROM experience").fetchone()
             self._trim_db(count)
             rows = self._db.execute("SELECT state, action FROM experience ORDER BY id").fetchall()
-        bad = sum(len(state) != _STATE_BYTES for state, _ in rows)
-        if bad:
-            raise ValueError(f"{self.path}: {bad} stored states are not {STATE_DIM} float32 values")
         n = len(rows)
         self._grow(n)
         if n:
             self._states[:n] = np.frombuffer(b"".join(r[0] for r in rows), dtype=_F32).reshape(n, STATE_DIM)
             self._actions[:n] = [r[1] for r in rows]
         self._n = n
+        if self.quarantined:
+            log.warning("experience store %s: quarantined %s", self.path, self.quarantined)
         log.info("experience store %s opened with %d records (%d ever added)", self.path, n, self.total_added)
+
+    def _quarantine_invalid(self) -> None:
+        """Move every row that is malformed or fails the bounds into ``quarantine`` (inside the caller's transaction)."""
+        rows = self._db.execute("SELECT id, vehicle, sim_time, state, action, loss FROM experience ORDER BY id").fetchall()
+        if not rows:
+            return
+        reasons: dict[int, str] = {}
+        usable = []
+        for r in rows:
+            ok_types = isinstance(r[3], bytes) and len(r[3]) == _STATE_BYTES and isinstance(r[1], str) and all(
+                isinstance(v, (int, float)) for v in (r[2], r[4])) and (r[5] is None or isinstance(r[5], (int, float)))
+            if ok_types:
+                usable.append(r)
+            else:
+                reasons[r[0]] = "malformed_row"
+        if usable:
+            states = np.frombuffer(b"".join(r[3] for r in usable), dtype=_F32).reshape(-1, STATE_DIM)
+            column = lambda i: np.array([np.nan if r[i] is None else r[i] for r in usable], dtype=np.float64)  # noqa: E731
+            if self.bounds is not None:
+                problems = experience_row_problems(self.bounds, states, column(4), column(2), column(5))
+            else:  # no bounds: still never train on a non-finite row
+                finite = np.isfinite(states).all(axis=1) & np.isfinite(column(4)) & np.isfinite(column(2))
+                problems = np.where(finite, -1, 0)
+            for r, p in zip(usable, problems):
+                if p >= 0:
+                    reasons[r[0]] = ROW_REASONS[p]
+        if not reasons:
+            return
+        bad = [(reason, rid) for rid, reason in reasons.items()]
+        self._db.executemany("INSERT OR REPLACE INTO quarantine (id, vehicle, sim_time, state, action, loss, reason) "
+                             "SELECT id, vehicle, sim_time, state, action, loss, ? FROM experience WHERE id = ?", bad)
+        self._db.executemany("DELETE FROM experience WHERE id = ?", [(rid,) for rid in reasons])
+        for reason in reasons.values():
+            self.quarantined[reason] = self.quarantined.get(reason, 0) + 1
 
     def close(self) -> None:
         with self._lock:
@@ -129,6 +174,11 @@ class ExperienceStore:
         vehicles = list(vehicles)
         if len(vehicles) != n or not all(isinstance(v, str) for v in vehicles):
             raise ValueError(f"vehicles must be {n} strings, got {len(vehicles)} items")
+        if self.bounds is not None:
+            problems = experience_row_problems(self.bounds, states, actions, sim_times, losses)
+            if (problems >= 0).any():
+                first = int(np.argmax(problems >= 0))
+                raise ValueError(f"row {first} fails validation: {ROW_REASONS[problems[first]]}")
         if n == 0:
             return
         blobs = np.ascontiguousarray(states, dtype=_F32)
@@ -218,20 +268,39 @@ class ExperienceStore:
 
     # ------------------------------------------------------------------------------------- meta
 
-    def get_meta(self, key: str, default: Any = None) -> Any:
+    def get_meta(self, key: str, default: Any = None, valid=None) -> Any:
+        """A persisted value; ``default`` when absent, or when it is not JSON or ``valid(value)`` is false
+        (then it is logged and counted in :attr:`quarantined` as ``meta:<key>``, and left for inspection)."""
         with self._lock:
             row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return default if row is None else json.loads(row[0])
+        if row is None:
+            return default
+        try:
+            value = json.loads(row[0])
+            ok = valid is None or bool(valid(value))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            log.warning("experience store %s: meta %r holds an unusable value %.80r; using %r", self.path, key, row[0], default)
+            self.quarantined[f"meta:{key}"] = self.quarantined.get(f"meta:{key}", 0) + 1
+            return default
+        return value
 
     def set_meta(self, key: str, value: Any) -> None:
         """Persist a small JSON value (e.g. the trainer's gradient-step counter); ValueError if not JSON."""
-        try:
-            text = json.dumps(value, allow_nan=False)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"meta value for {key!r} is not JSON: {exc}") from None
-        with self._lock:
-            self._db.execute("INSERT INTO meta (key, value) VALUES (?, ?) "
-                             "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text))
+        self.set_meta_many({key: value})
+
+    def set_meta_many(self, values: dict[str, Any]) -> None:
+        """Persist several small JSON values in one transaction; ValueError (and nothing written) if one is not JSON."""
+        rows = []
+        for key, value in values.items():
+            try:
+                rows.append((key, json.dumps(value, allow_nan=False)))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"meta value for {key!r} is not JSON: {exc}") from None
+        with self._lock, self._transaction():
+            self._db.executemany("INSERT INTO meta (key, value) VALUES (?, ?) "
+                                 "ON CONFLICT(key) DO UPDATE SET value = excluded.value", rows)
 
 
 class _Transaction:

@@ -6,25 +6,32 @@ trainer's threshold Th (loss-aware selection, paper Section IV); with no model o
 everything. It fetches the newest model and Th at start (get on the trainer's queryable), then follows
 their updates. To keep gradient steps per simulated second fixed, it does not run more than
 ``learning.max_lead_s`` simulated seconds ahead of what its trainer has trained on.
+
+A restarted interactor resumes its clock at the simulated time its trainer says it has trained on
+(the first threshold it receives), under a new ``run_id`` that tells the trainer the clock restarted;
+episode numbers follow from the clock. Models and thresholds are refused, and counted per reason, when
+they fail :mod:`common.validation` or claim training on time this interactor has not yet simulated.
 """
 
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
-from collections import Counter
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, encode
+from common.codec import RejectCounter, encode, wire_to_arrays
 from common.config import DUCFConfig
 from common.messages import Clock, EdgeMetrics, EdgeModel, Experience, Threshold
-from common.policy import NumpyPolicy
+from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
+from common.validation import Bounds, edge_model_problem, threshold_problem
 from common.zenoh_session import get_latest
 from vehicle_interactor.world import World
 
@@ -34,21 +41,32 @@ CLOCK_EVERY_STEPS = 5  # publish the simulated clock twice a simulated second
 
 @dataclass
 class UploadCounters:
-    """Experiences generated / uploaded / discarded and bytes sent, per vehicle and in total."""
+    """Experiences generated / uploaded and bytes sent: totals, and per vehicle for the newest vehicles.
 
-    generated: Counter = field(default_factory=Counter)
-    uploaded: Counter = field(default_factory=Counter)
-    bytes_sent: Counter = field(default_factory=Counter)
+    The per-vehicle table keeps at most ``max_vehicles`` entries (the oldest vehicle is dropped first):
+    a long-running interactor meets unboundedly many vehicles, the totals stay exact.
+    """
+
+    max_vehicles: int = 10_000
+    total: dict = field(default_factory=lambda: {"generated": 0, "uploaded": 0, "bytes_sent": 0})
+    vehicles: OrderedDict = field(default_factory=OrderedDict)
+
+    def add(self, vid: str, generated: int = 0, uploaded: int = 0, bytes_sent: int = 0) -> None:
+        row = self.vehicles.get(vid)
+        if row is None:
+            row = self.vehicles[vid] = {"generated": 0, "uploaded": 0, "bytes_sent": 0}
+            if len(self.vehicles) > self.max_vehicles:
+                self.vehicles.popitem(last=False)
+        for key, n in (("generated", generated), ("uploaded", uploaded), ("bytes_sent", bytes_sent)):
+            row[key] += n
+            self.total[key] += n
 
     def totals(self) -> dict[str, int]:
-        gen, up = sum(self.generated.values()), sum(self.uploaded.values())
-        return {"generated": gen, "uploaded": up, "discarded": gen - up, "bytes_sent": sum(self.bytes_sent.values())}
+        gen, up = self.total["generated"], self.total["uploaded"]
+        return {"generated": gen, "uploaded": up, "discarded": gen - up, "bytes_sent": self.total["bytes_sent"]}
 
     def per_vehicle(self) -> dict[str, dict[str, int]]:
-        return {
-            v: {"generated": g, "uploaded": self.uploaded[v], "discarded": g - self.uploaded[v], "bytes_sent": self.bytes_sent[v]}
-            for v, g in self.generated.items()
-        }
+        return {v: {**r, "discarded": r["generated"] - r["uploaded"]} for v, r in self.vehicles.items()}
 
 
 def select_for_upload(losses: np.ndarray | None, threshold: float | None) -> np.ndarray | None:
@@ -62,12 +80,15 @@ class VehicleInteractor:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log)
-        self.counters = UploadCounters()
+        self.bounds = Bounds.from_config(cfg)
+        self.run_id = secrets.token_hex(8)  # new each start: tells the trainer our clock restarted
+        self.counters = UploadCounters(cfg.limits.max_tracked_vehicles)
         self.policy: NumpyPolicy | None = None
         self.model_version = 0
         self.threshold: float | None = None
         self.trained_sim_time = 0.0
         self.trainer_seen = False
+        self.resumed = False  # the clock has been set from the trainer's first threshold
         self.sim_clock = 0.0  # simulated seconds over all episodes: the experience clock the trainer paces on
         self.step_count = 0
         self.episodes_done: list[dict] = []
@@ -76,14 +97,18 @@ class VehicleInteractor:
     # ------------------------------------------------------------------ inputs from the trainer
     def on_model(self, payload) -> None:
         msg = self.rejects.decode(payload, EdgeModel, "edge_model")
-        if msg is None or msg.intersection != self.x:
+        if msg is None:
             return
+        if msg.intersection != self.x:
+            return self.rejects.refuse("edge_model", "wrong_intersection", msg.intersection)
         try:
-            policy = NumpyPolicy(msg.weights, hidden=self.cfg.learning.hidden)
-        except Exception as exc:  # wrong shapes: count and keep the current model
-            self.rejects.counts["edge_model"] += 1
-            event(log, "model_rejected", logging.WARNING, reason=str(exc))
-            return
+            arrays = wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden))
+        except ValueError as exc:  # CodecError: wrong names or shapes; keep the current model
+            return self.rejects.refuse("edge_model", getattr(exc, "reason", "wrong_shape"), exc)
+        problem = edge_model_problem(self.bounds, msg, arrays)
+        if problem is not None:
+            return self.rejects.refuse("edge_model", problem, f"version={msg.version}")
+        policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
         with self._lock:
             if msg.version >= self.model_version:
                 self.policy, self.model_version = policy, msg.version
@@ -91,12 +116,19 @@ class VehicleInteractor:
 
     def on_threshold(self, payload) -> None:
         msg = self.rejects.decode(payload, Threshold, "threshold")
-        if msg is None or msg.intersection != self.x:
+        if msg is None:
             return
+        problem = "wrong_intersection" if msg.intersection != self.x else threshold_problem(self.bounds, msg)
         with self._lock:
-            self.threshold = msg.threshold
-            self.trained_sim_time = max(self.trained_sim_time, msg.trained_sim_time)
-            self.trainer_seen = True
+            # a trainer's steps stand for simulated time we sent it: never more than our clock
+            if problem is None and self.resumed and msg.trained_sim_time > self.sim_clock + self.cfg.limits.clock_slack_s:
+                problem = "trained_time_ahead"
+            if problem is None:
+                self.threshold = msg.threshold
+                self.trained_sim_time = max(self.trained_sim_time, msg.trained_sim_time)
+                self.trainer_seen = True
+        if problem is not None:
+            self.rejects.refuse("threshold", problem, f"trained_sim_time={msg.trained_sim_time:.6g}")
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -110,10 +142,12 @@ class VehicleInteractor:
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:
                 handle(payload)
-        event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version)
+        event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version, run_id=self.run_id)
         vc = self.cfg.vehicle
-        episode = 0
         try:
+            if not self.wait_for_trainer():
+                return
+            episode = int(self.sim_clock // self.cfg.episode_seconds)  # resumed clocks resume the episode count
             while not self.stop and (vc.episodes == 0 or episode < vc.episodes):
                 self.run_episode(episode)
                 episode += 1
@@ -151,12 +185,13 @@ class VehicleInteractor:
 
     def publish_clock(self) -> None:
         totals = self.counters.totals()
-        msg = Clock(intersection=self.x, sim_time=self.sim_clock, generated=totals["generated"], uploaded=totals["uploaded"])
+        msg = Clock(run_id=self.run_id, intersection=self.x, sim_time=self.sim_clock, generated=totals["generated"], uploaded=totals["uploaded"])
         self.session.put(keys.edge_clock(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def wait_for_trainer(self) -> bool:
         """Flow control: hold until the trainer has announced itself, and while more than max_lead_s ahead
         of it; False when stopping. max_lead_s = 0 runs free (and uploads even with no trainer listening)."""
+        self.resume_clock()
         lead = self.cfg.learning.max_lead_s
         if lead <= 0:
             return not self.stop
@@ -170,7 +205,18 @@ class VehicleInteractor:
             waited += 1
             if self.stop.wait(0.005):
                 return False
+            self.resume_clock()
         return not self.stop
+
+    def resume_clock(self) -> None:
+        """Once, at the first threshold: continue from the time the trainer has trained on (a restart)."""
+        with self._lock:
+            if self.resumed or not self.trainer_seen:
+                return
+            self.resumed = True
+            if self.trained_sim_time > self.sim_clock:
+                event(log, "clock_resumed", sim_clock=round(self.sim_clock, 2), trained=round(self.trained_sim_time, 2))
+                self.sim_clock = self.trained_sim_time
 
     def upload(self, exp, episode: int, policy: NumpyPolicy | None, version: int, threshold: float | None) -> None:
         losses = None
@@ -180,8 +226,8 @@ class VehicleInteractor:
         chosen = select_for_upload(losses, threshold)
         for j in range(exp.state.shape[0]):
             vid = f"e{episode}v{exp.vehicle_id[j]}"
-            self.counters.generated[vid] += 1
             if chosen is not None and not chosen[j]:
+                self.counters.add(vid, generated=1)
                 continue
             msg = Experience(
                 intersection=self.x,
@@ -194,8 +240,7 @@ class VehicleInteractor:
             )
             payload = encode(msg)
             self.session.put(keys.experience(self.x, vid), payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            self.counters.uploaded[vid] += 1
-            self.counters.bytes_sent[vid] += len(payload)
+            self.counters.add(vid, generated=1, uploaded=1, bytes_sent=len(payload))
 
     def publish_metrics(self, episode: int, world: World) -> None:
         m = world.metrics()[0]
@@ -223,5 +268,6 @@ class VehicleInteractor:
             **self.counters.totals(),
             "per_vehicle": self.counters.per_vehicle(),
             "episodes": self.episodes_done,
-            "rejected": dict(self.rejects.counts),
+            "run_id": self.run_id,
+            "rejected": self.rejects.snapshot(),
         }

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from common.codec import wire_to_arrays
+from deploy.secure_profile import client_overrides
 
 FAST = [
     "federation.local_steps=60",
@@ -16,6 +20,7 @@ FAST = [
     "learning.steps_per_sim_second=10",
     "learning.publish_every=20",
 ]
+MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "make_certs.sh"
 
 
 def arrays(weights) -> dict[str, np.ndarray]:
@@ -37,3 +42,21 @@ def log_events(path: Path, name: str) -> list[dict[str, str]]:
         if f" {name} " in line or line.endswith(f" {name}"):
             out.append(dict(re.findall(r"(\w+)=(\S+)", line.split(f" {name}", 1)[1])))
     return out
+
+
+def make_certs(out: Path, *intersections: str) -> Path:
+    """``deploy/make_certs.sh out X…`` (CA, router, aggregator, monitor, trainer-X, vehicle-X); skips without openssl."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: deploy/make_certs.sh needs it to make the test certificates")
+    subprocess.run(["bash", str(MAKE_CERTS), str(out), *intersections], check=True, capture_output=True, timeout=60)
+    return out
+
+
+def tls_sets(cert_dir: Path, cn: str) -> list[str]:
+    """``--set zenoh.tls_…`` arguments that give a daemon the identity ``cn`` from ``cert_dir``."""
+    return [arg for item in client_overrides(cert_dir, cn) for arg in ("--set", item)]
+
+
+def refused(stats: dict, kind: str) -> int:
+    """Refusals of one message kind in a daemon's stats (its ``rejected`` counts are ``kind:reason``)."""
+    return sum(n for label, n in stats.get("rejected", {}).items() if label.split(":", 1)[0] == kind)

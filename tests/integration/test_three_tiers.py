@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from deploy.launcher import Processes, TrafficWatcher, run_up
-from tests.integration.harness import FAST, arrays, log_events, wait_for
+from tests.integration.harness import FAST, arrays, log_events, refused, wait_for
 
 pytestmark = pytest.mark.integration
 ETA = 0.9  # federation.server_lr default
@@ -125,9 +125,9 @@ def test_an_edge_trainer_restarted_mid_run_keeps_its_experience_and_an_aggregato
             sub.undeclare()
     assert codes == {"vehicle-A": 0, "trainer-A": 0, "aggregator": 0}
     # the bad messages were counted and dropped; nobody died of them
-    assert procs.read_stats("trainer-A")["rejected"].get("experience", 0) >= 2
-    assert procs.read_stats("vehicle-A")["rejected"].get("edge_model", 0) >= 1
-    assert procs.read_stats("aggregator")["rejected"].get("local_update", 0) >= 1
+    assert refused(procs.read_stats("trainer-A"), "experience") >= 2
+    assert refused(procs.read_stats("vehicle-A"), "edge_model") >= 1
+    assert refused(procs.read_stats("aggregator"), "local_update") >= 1
 
 
 def send_bad_messages(session) -> None:
@@ -142,7 +142,7 @@ def send_bad_messages(session) -> None:
                    "global_version": 0, "weights": {"tensors": {"w": {"shape": [1], "dtype": "float32",
                                                                        "data": np.array([np.nan], np.float32).tobytes()}},
                                                      "checksum": "0" * 64}}
-    wrong_shape = LocalUpdate(round=0, intersection="A", weights=weights_to_wire({"w": np.ones(3)}), density=1.0,
+    wrong_shape = LocalUpdate(run_id="0123456789abcdef", round=0, intersection="A", weights=weights_to_wire({"w": np.ones(3)}), density=1.0,
                               samples=1, train_loss=0.1, steps=1)
     for key, payload in (
         (keys.experience("A", "intruder"), b"\x00garbage"),

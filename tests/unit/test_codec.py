@@ -42,6 +42,9 @@ def experience(**over) -> Experience:
     return Experience(**(fields | over))
 
 
+RUN = "0123456789abcdef"
+
+
 def samples() -> list:
     """One valid message of every kind."""
     w = small_weights()
@@ -54,10 +57,10 @@ def samples() -> list:
         EdgeMetrics(intersection="x1", episode=2, sim_time=120.0, vehicles=40, collided=0, collision_ratio=0.0,
                     mean_velocity=12.5, discomfort_sum=300.0, discomfort_per_step=6.2, waiting=1, generated=4000,
                     uploaded=1200, discarded=2800, bytes_sent=280000),
-        RoundStart(round=0, weights=w, deadline_s=60.0, strategy="density", global_version=0),
-        LocalUpdate(round=1, intersection="x2", weights=w, density=900.0, samples=4800, train_loss=0.01, steps=200),
-        GlobalModel(round=1, version=2, weights=w, strategy="uniform"),
-        Clock(intersection="x1", sim_time=12.5, generated=300, uploaded=280),
+        RoundStart(run_id=RUN, round=0, weights=w, deadline_s=60.0, strategy="density", global_version=0),
+        LocalUpdate(run_id=RUN, round=1, intersection="x2", weights=w, density=900.0, samples=4800, train_loss=0.01, steps=200),
+        GlobalModel(run_id=RUN, round=1, version=2, weights=w, strategy="uniform"),
+        Clock(run_id=RUN, intersection="x1", sim_time=12.5, generated=300, uploaded=280),
     ]
 
 
@@ -123,9 +126,9 @@ def edited(msg, path: tuple, value) -> bytes:
     return pack(obj)
 
 
-@pytest.mark.parametrize("version", [2, 0, True, 1.0, "1", None])
+@pytest.mark.parametrize("version", [1, 3, 0, True, 2.0, "2", None])
 def test_rejects_wrong_schema_version(version):
-    message = rf"experience: unsupported schema_version {re.escape(repr(version))} \(expected 1\)"
+    message = rf"experience: unsupported schema_version {re.escape(repr(version))} \(expected 2\)"
     with pytest.raises(CodecError, match=message):
         decode(edited(experience(), ("schema_version",), version), Experience)
 
@@ -235,5 +238,10 @@ def test_reject_counter_counts_and_logs_once(caplog):
         assert counter.decode(good, Experience, "experience") == experience()
         assert counter.decode(b"junk", Experience, "experience") is None
         assert counter.decode(encode(samples()[2]), Experience, "experience") is None
-    assert counter.counts == {"experience": 2}
-    assert len(caplog.records) == 1 and "dropped experience payload: payload is not valid msgpack" in caplog.text
+    assert counter.snapshot() == {"experience:not_msgpack": 1, "experience:wrong_kind": 1}
+    assert counter.total() == 2
+    assert len(caplog.records) == 2 and "refused experience message: not_msgpack (payload is not valid msgpack" in caplog.text
+    with caplog.at_level(logging.WARNING, logger="common.codec"):
+        counter.decode(b"more junk", Experience, "experience")  # same reason again: counted, not logged
+        counter.refuse("experience", "state_out_of_range")
+    assert counter.snapshot()["experience:not_msgpack"] == 2 and len(caplog.records) == 3

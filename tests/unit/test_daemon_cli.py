@@ -30,7 +30,7 @@ def test_log_json_lines_parse_and_the_start_line_masks_the_key():
     [
         (["trainer", "--intersection", "A", "--density", "0"], "--density"),
         (["vehicle", "--intersection", "A/B", "--density", "300"], "intersection id"),
-        (["aggregator", "--set", "federation.strategy=median"], "federation.strategy"),
+        (["aggregator", "--set", "federation.strategy=mode"], "federation.strategy"),
         (["aggregator", "--set", "nonsense"], "section.key=value"),
         (["aggregator", "--config", "/nonexistent.toml"], "not found"),
     ],

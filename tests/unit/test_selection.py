@@ -26,8 +26,15 @@ def test_threshold_of_a_batch_discards_about_p_of_that_batch(losses, p):
 
 def test_counters_per_vehicle_and_total():
     c = UploadCounters()
-    c.generated.update({"v1": 3, "v2": 2})
-    c.uploaded.update({"v1": 1, "v2": 2})
-    c.bytes_sent.update({"v1": 100, "v2": 200})
+    c.add("v1", generated=3, uploaded=1, bytes_sent=100)
+    c.add("v2", generated=2, uploaded=2, bytes_sent=200)
     assert c.totals() == {"generated": 5, "uploaded": 3, "discarded": 2, "bytes_sent": 300}
     assert c.per_vehicle()["v1"] == {"generated": 3, "uploaded": 1, "discarded": 2, "bytes_sent": 100}
+
+
+def test_per_vehicle_table_is_bounded_and_totals_stay_exact():
+    c = UploadCounters(max_vehicles=3)
+    for i in range(10):
+        c.add(f"v{i}", generated=2, uploaded=1, bytes_sent=10)
+    assert list(c.per_vehicle()) == ["v7", "v8", "v9"]  # the newest vehicles
+    assert c.totals() == {"generated": 20, "uploaded": 10, "discarded": 10, "bytes_sent": 100}

@@ -1,0 +1,146 @@
+"""Semantic checks at the trust boundary: what a message that decodes may still not claim.
+
+The codec (:mod:`common.codec`) proves a payload is a well-formed DUCF message with finite floats; this
+module proves its values are *plausible* for the configured world: actions within the physical
+limits, states within the geometry, times, counts, densities and weights within the bounds of
+``[limits]``. Every check returns a short, fixed reason code (``None``: fine), so refusals can be
+counted per kind and reason without the counter growing with what a peer sends. A message that fails
+is refused, never clipped into use (docs/DESIGN-CHOICES.md, "Trust boundary").
+
+Stateful rules (a clock that must not run backwards, rounds of one aggregator run) live with the
+daemon that holds the state; they use the same reason codes and counter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import DUCFConfig
+from common.messages import STATE_DIM, Clock, EdgeMetrics, EdgeModel, Experience, GlobalModel, LocalUpdate, RoundStart, Threshold
+
+FEATURES = 4  # per vehicle in the state: position (ego) or gap (neighbour), velocity, acceleration, last action
+MAX_COUNT = 2**40  # versions, steps and counters: far beyond any real run, far below float/int trouble
+_TOL = 1e-3  # float32 rounding at the limits
+ROW_REASONS = ("state_out_of_range", "rule_action_out_of_range", "sim_time_out_of_range", "loss_out_of_range")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Every limit a received value is held to, derived once from a config."""
+
+    state_low: np.ndarray  # (24,)
+    state_high: np.ndarray
+    action_low: float
+    action_high: float
+    max_loss: float  # (π(s) − a)² with π ∈ [−3, 3] (tanh × 3) and a within the action limits
+    max_sim_time: float
+    max_density: float
+    max_samples: int
+    max_local_steps: int
+    max_weight_abs: float
+    max_deadline_s: float
+
+    @classmethod
+    def from_config(cls, cfg: DUCFConfig) -> "Bounds":
+        w, lim = cfg.world, cfg.limits
+        reach = w.lane_length + 4 * w.conflict_offset  # farthest projected gap on a cyber lane
+        ego = [-(w.conflict_offset + w.v_max * w.dt), 0.0, w.a_min, w.a_min], [w.lane_length, w.v_max, w.a_max, w.a_max]
+        neighbour = [-reach, 0.0, w.a_min, w.a_min], [max(reach, cfg.state.pad_gap), w.v_max, w.a_max, w.a_max]
+        n = STATE_DIM // FEATURES - 1
+        low = np.array(ego[0] + neighbour[0] * n, dtype=np.float64) - _TOL
+        high = np.array(ego[1] + neighbour[1] * n, dtype=np.float64) + _TOL
+        reach_a = max(abs(w.a_min), abs(w.a_max))
+        return cls(low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
+                   lim.max_density, cfg.store.max_records, cfg.federation.local_steps, lim.max_weight_abs,
+                   lim.max_deadline_s)
+
+
+def experience_row_problems(b: Bounds, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray,
+                            losses: np.ndarray) -> np.ndarray:
+    """Per row, the index into :data:`ROW_REASONS` of its first problem, or −1 (vectorized over rows).
+
+    ``losses`` holds NaN where there was none (no model yet); any other non-finite value is a problem.
+    """
+    states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
+    actions, sim_times, losses = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (actions, sim_times, losses))
+    bad = np.stack([
+        ~((states >= b.state_low) & (states <= b.state_high)).all(axis=1),  # NaN compares False: refused too
+        ~((actions >= b.action_low) & (actions <= b.action_high)),
+        ~((sim_times >= 0) & (sim_times <= b.max_sim_time)),
+        ~(np.isnan(losses) | ((losses >= 0) & (losses <= b.max_loss))),
+    ])
+    first = np.argmax(bad, axis=0)
+    return np.where(bad.any(axis=0), first, -1)
+
+
+def _weights_problem(b: Bounds, arrays: Mapping[str, np.ndarray]) -> str | None:
+    if any(np.abs(a).max(initial=0.0) > b.max_weight_abs for a in arrays.values()):
+        return "weights_out_of_range"
+    return None
+
+
+def _counts_problem(*counts: int) -> str | None:
+    return "count_out_of_range" if any(c > MAX_COUNT for c in counts) else None
+
+
+def experience_problem(b: Bounds, msg: Experience) -> str | None:
+    row = experience_row_problems(b, np.asarray(msg.state), np.array([msg.rule_action]), np.array([msg.sim_time]),
+                                  np.array([np.nan if msg.loss is None else msg.loss]))[0]
+    return ROW_REASONS[row] if row >= 0 else _counts_problem(msg.model_version)
+
+
+def threshold_problem(b: Bounds, msg: Threshold) -> str | None:
+    if msg.threshold is not None and msg.threshold > b.max_loss:
+        return "threshold_out_of_range"
+    if msg.trained_sim_time > b.max_sim_time:
+        return "sim_time_out_of_range"
+    return _counts_problem(msg.model_version, msg.train_steps)
+
+
+def clock_problem(b: Bounds, msg: Clock) -> str | None:
+    if msg.sim_time > b.max_sim_time:
+        return "sim_time_out_of_range"
+    if msg.uploaded > msg.generated:
+        return "uploaded_exceeds_generated"
+    return _counts_problem(msg.generated)
+
+
+def edge_model_problem(b: Bounds, msg: EdgeModel, arrays: Mapping[str, np.ndarray]) -> str | None:
+    return _counts_problem(msg.version) or _weights_problem(b, arrays)
+
+
+def round_start_problem(b: Bounds, msg: RoundStart, arrays: Mapping[str, np.ndarray], strategies: set[str]) -> str | None:
+    if msg.strategy not in strategies:
+        return "unknown_strategy"
+    if msg.deadline_s > b.max_deadline_s:
+        return "deadline_out_of_range"
+    return _counts_problem(msg.round, msg.global_version) or _weights_problem(b, arrays)
+
+
+def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.ndarray]) -> str | None:
+    if msg.density > b.max_density:
+        return "density_out_of_range"
+    if msg.samples > b.max_samples:
+        return "samples_out_of_range"
+    if msg.steps > b.max_local_steps:
+        return "steps_out_of_range"
+    if msg.train_loss > b.max_loss:
+        return "loss_out_of_range"
+    return _counts_problem(msg.round) or _weights_problem(b, arrays)
+
+
+def global_model_problem(b: Bounds, msg: GlobalModel, arrays: Mapping[str, np.ndarray]) -> str | None:
+    return _counts_problem(msg.round, msg.version) or _weights_problem(b, arrays)
+
+
+def edge_metrics_problem(b: Bounds, msg: EdgeMetrics, v_max: float) -> str | None:
+    if msg.collided > msg.vehicles or msg.uploaded > msg.generated or msg.discarded > msg.generated:
+        return "counts_inconsistent"
+    if msg.mean_velocity > v_max + _TOL:
+        return "velocity_out_of_range"
+    if msg.sim_time > b.max_sim_time:
+        return "sim_time_out_of_range"
+    return _counts_problem(msg.episode, msg.vehicles, msg.generated, msg.bytes_sent, msg.model_version)
