@@ -87,3 +87,18 @@ def test_rejects_unserialisable_extra(tmp_path):
     with pytest.raises(ValueError, match="extra"):
         save_checkpoint(tmp_path, bad)
     assert not list(tmp_path.iterdir())
+
+
+def test_a_damaged_or_out_of_bounds_newest_file_is_quarantined(tmp_path):
+    save_checkpoint(tmp_path, checkpoint(1))
+    big = checkpoint(2)
+    big.arrays = {n: a * 1e5 for n, a in big.arrays.items()}
+    save_checkpoint(tmp_path, big)
+    (tmp_path / "round-00003.ducf").write_bytes(b"\xc1" * 64)
+    seen = []
+    loaded = load_latest_checkpoint(tmp_path, max_abs=1e3, on_quarantine=lambda path, why: seen.append((path.name, why)))
+    assert loaded.round == 1
+    assert [name for name, _ in seen] == ["round-00003.ducf", "round-00002.ducf"] and "exceed" in seen[1][1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "round-00001.ducf", "round-00002.ducf.quarantined", "round-00003.ducf.quarantined"]
+    assert load_latest_checkpoint(tmp_path, max_abs=1e3).round == 1  # quarantined files are never read again

@@ -127,3 +127,42 @@ def test_meta_persists_and_rejects_non_json(tmp_path):
             store.set_meta("bad", float("nan"))
     with ExperienceStore(path, max_records=10) as again:
         assert again.get_meta("step") == 2 and again.get_meta("info") == {"round": 3, "ids": ["a", "b"]}
+
+
+def test_rows_failing_validation_are_refused_and_quarantined_on_open(tmp_path):
+    import sqlite3
+
+    from common.config import load_config
+    from common.validation import Bounds
+
+    bounds = Bounds.from_config(load_config())
+    path = tmp_path / "x.sqlite"
+    with ExperienceStore(path, max_records=100, bounds=bounds) as store:
+        good = batch(4)
+        good["states"][:] = 1.0
+        good["actions"][:] = 0.5
+        good["losses"][:] = np.nan
+        store.add(**good)
+        bad = dict(good, actions=np.array([0.5, 1e39, 0.5, 0.5]))
+        with pytest.raises(ValueError, match="rule_action_out_of_range"):
+            store.add(**bad)
+        assert len(store) == 4
+    db = sqlite3.connect(path)  # what an older build, a hand edit or a damaged disk may leave behind
+    db.execute("INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES ('w', 1.0, ?, 1e39, NULL)",
+               (np.ones(24, np.float32).tobytes(),))
+    db.execute("INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES ('w', 1.0, ?, 0.1, NULL)",
+               (b"short",))
+    db.execute("INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES ('w', 1.0, ?, 0.1, NULL)",
+               (np.full(24, 1e6, np.float32).tobytes(),))
+    db.execute("INSERT INTO meta (key, value) VALUES ('train_steps', '\"lots\"')")
+    db.commit()
+    db.close()
+    with ExperienceStore(path, max_records=100, bounds=bounds) as store:
+        assert len(store) == 4 and np.isfinite(store.actions).all() and (np.abs(store.actions) <= 3).all()
+        assert store.get_meta("train_steps", 0, valid=lambda v: type(v) is int) == 0
+        assert store.quarantined == {"rule_action_out_of_range": 1, "malformed_row": 1, "state_out_of_range": 1,
+                                     "meta:train_steps": 1}
+    with ExperienceStore(path, max_records=100, bounds=bounds) as store:  # quarantine is kept, not re-counted
+        assert len(store) == 4 and store.quarantined == {}
+        (n,) = store._db.execute("SELECT count(*) FROM quarantine").fetchone()
+        assert n == 3

@@ -1,0 +1,238 @@
+"""Every subscriber, fed what a hostile peer can send: schema-valid extremes, mutated copies, garbage.
+
+Each test drives the daemon's own callback (the code path its Zenoh subscriber runs) with fake samples
+and checks the issue's promise: nothing raises out of a callback, nothing invalid is stored or used,
+and every message is either accepted or counted as a refusal.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import msgpack
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cloud_aggregator.daemon import CloudAggregator
+from common import keys
+from common.codec import encode, weights_to_wire
+from common.config import load_config
+from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
+from common.policy import expected_shapes
+from common.runtime import StopFlag
+from common.validation import Bounds, experience_row_problems
+from edge_trainer.daemon import EdgeTrainer
+from vehicle_interactor.daemon import VehicleInteractor
+
+RUN = "0123456789abcdef"
+EXTREME = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, -0.0, 1e39, -1e39, 1e300, -1e300, 3.0, 3.0001, -3.0001, 1e-45, 5e8, 200.0, 1e6]),
+)
+COUNT = st.one_of(st.integers(min_value=-5, max_value=2**64 - 1), st.sampled_from([0, 1, 10**9]))
+SUITE = settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+class FakeSession:
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key, payload, **_kw) -> None:
+        self.puts.append((str(key), bytes(payload)))
+
+
+class FakePayload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class FakeSample:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, FakePayload(data)
+
+
+def config(tmp_path):
+    tmp_path = Path(tempfile.mkdtemp(dir=tmp_path))
+    return load_config(None, [f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"])
+
+
+def weights(scale: float = 0.1):
+    rng = np.random.default_rng(0)
+    return weights_to_wire({n: rng.normal(0, 1, s) * scale for n, s in expected_shapes(64).items()})
+
+
+def raw(msg) -> dict:
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def mutate(data: bytes, how: int, where: int, junk: bytes) -> bytes:
+    """A truncated, bit-flipped, spliced or bloated copy of a live payload."""
+    i = where % max(len(data), 1)
+    return [data[:i], data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:], data[:i] + junk + data[i:], data + junk * 50][how]
+
+
+PAYLOAD_EDIT = st.tuples(st.integers(0, 3), st.integers(0, 10**6), st.binary(min_size=1, max_size=64))
+
+
+def feed(callback, key: str, payloads: list[bytes]) -> None:
+    for data in payloads:
+        callback(FakeSample(key, data))  # must never raise
+
+
+# ------------------------------------------------------------------------------ edge trainer
+
+@contextmanager
+def fresh_trainer(tmp_path):
+    """A new trainer with a store of its own (hypothesis runs many examples in one test)."""
+    t = EdgeTrainer(config(tmp_path), FakeSession(), "A", 300.0, StopFlag(install=False))
+    try:
+        yield t
+    finally:
+        t.store.close()
+
+
+def experience_map(state, action, sim_time, loss, version):
+    good = raw(Experience(intersection="A", vehicle_id="v1", state=np.zeros(24), rule_action=0.0, model_version=0,
+                          sim_time=1.0))
+    return good | {"state": np.asarray(state, dtype=np.float32).tobytes(), "rule_action": action, "sim_time": sim_time,
+                   "loss": loss, "model_version": version}
+
+
+@SUITE
+@given(values=st.lists(st.tuples(st.lists(EXTREME, min_size=24, max_size=24), EXTREME, EXTREME,
+                                 st.one_of(st.none(), EXTREME), COUNT), min_size=1, max_size=8),
+       edits=st.lists(PAYLOAD_EDIT, max_size=6))
+def test_trainer_experience_extremes_never_reach_the_store(tmp_path, values, edits):
+    with fresh_trainer(tmp_path) as trainer:
+        with np.errstate(over="ignore"):
+            payloads = [msgpack.packb(experience_map(*v), use_bin_type=True) for v in values]
+        live = encode(Experience(intersection="A", vehicle_id="v1", state=np.zeros(24), rule_action=0.5, model_version=0, sim_time=1.0))
+        payloads += [mutate(live, *e) for e in edits] + [b"", b"\xc1", msgpack.packb([1, 2])]
+        before, refused = len(trainer.store), trainer.rejects.total()
+        feed(trainer.on_experience, keys.experience("A", "v1"), payloads)
+        accepted = len(trainer.inbox)
+        trainer.drain_inbox()
+        assert accepted + trainer.rejects.total() - refused == len(payloads)
+        assert len(trainer.store) == before + accepted
+        b = Bounds.from_config(trainer.cfg)
+        n = len(trainer.store)
+        problems = experience_row_problems(b, trainer.store.states, trainer.store.actions, np.ones(n), np.full(n, np.nan))
+        assert (problems == -1).all()
+
+
+@SUITE
+@given(clocks=st.lists(st.tuples(EXTREME, COUNT, COUNT, st.sampled_from([RUN, "fedcba9876543210", "bad"])), max_size=10))
+def test_trainer_clock_cannot_jump_or_run_backwards(tmp_path, clocks):
+    with fresh_trainer(tmp_path) as trainer:
+        trainer.covered = 30.0
+        template = raw(Clock(run_id=RUN, intersection="A", sim_time=0.0, generated=0, uploaded=0))
+        payloads = [msgpack.packb(template | {"sim_time": t, "generated": g, "uploaded": u, "run_id": r}) for t, g, u, r in clocks]
+        accepted = 0
+        limit = trainer.covered + trainer.cfg.learning.max_lead_s + trainer.cfg.limits.clock_slack_s
+        for data in payloads:
+            last, refused = (trainer.clock, trainer.clock_run), trainer.rejects.total()
+            trainer.on_clock(FakeSample(keys.edge_clock("A"), data))
+            if trainer.rejects.total() == refused:
+                accepted += 1
+                assert 0 <= trainer.clock <= limit
+                assert trainer.clock_run != last[1] or trainer.clock >= last[0]
+            else:
+                assert (trainer.clock, trainer.clock_run) == last
+        assert accepted + trainer.rejects.total() == len(payloads)
+
+
+@SUITE
+@given(rounds=st.lists(st.tuples(COUNT, st.sampled_from([RUN, "fedcba9876543210"]), EXTREME, st.sampled_from(
+    ["density", "median", "evil"]), st.sampled_from([0.1, 1e4])), max_size=8))
+def test_trainer_takes_only_rounds_of_its_run_within_a_step(tmp_path, rounds):
+    with fresh_trainer(tmp_path) as trainer:
+        trainer.run_id, trainer.last_round = RUN, 4
+        template = raw(RoundStart(run_id=RUN, round=5, weights=weights(), deadline_s=60.0, strategy="density", global_version=1))
+        big = raw(RoundStart(run_id=RUN, round=5, weights=weights(1e4), deadline_s=60.0, strategy="density", global_version=1))
+        for r, run, deadline, strategy, scale in rounds:
+            base = big if scale > 1e3 else template
+            data = msgpack.packb(base | {"round": r, "run_id": run, "deadline_s": deadline, "strategy": strategy})
+            refused = trainer.rejects.total()
+            trainer.pending_round = None
+            trainer.on_round(data)
+            took = trainer.pending_round
+            assert (took is not None) != (trainer.rejects.total() == refused + 1)  # taken, or refused and counted
+            if took is not None:
+                assert took.run_id == RUN and 4 <= took.round <= 4 + trainer.cfg.limits.max_round_step
+                assert took.strategy != "evil" and 0 < took.deadline_s <= trainer.cfg.limits.max_deadline_s
+                trainer.maybe_start_round()  # loads the weights: never raises for what on_round let through
+                trainer.round = None
+
+
+# ------------------------------------------------------------------------------ cloud aggregator
+
+@SUITE
+@given(updates=st.lists(st.tuples(COUNT, st.sampled_from(["A", "B", "Z"]), EXTREME, COUNT, EXTREME, COUNT,
+                                  st.sampled_from([RUN, "fedcba9876543210"]), st.sampled_from([0.1, -1.0, 1e4])),
+                        max_size=8),
+       edits=st.lists(PAYLOAD_EDIT, max_size=4))
+def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, updates, edits):
+    ca = CloudAggregator(config(tmp_path), FakeSession(), StopFlag(install=False))
+    ca.run_id, ca.open_round, ca.alive_trainers, ca.expected = RUN, 3, {"A", "B"}, {"A", "B"}
+    def update(scale: float = 0.1) -> LocalUpdate:
+        return LocalUpdate(run_id=RUN, round=3, intersection="A", weights=weights(scale), density=300.0, samples=10,
+                           train_loss=0.1, steps=600)
+
+    w = {scale: raw(update(scale))["weights"] for scale in (0.1, -1.0, 1e4)}
+    template = raw(update())
+    payloads = [(x, msgpack.packb(template | {"round": r, "intersection": x, "density": d, "samples": n, "train_loss": loss,
+                                              "steps": steps, "run_id": run, "weights": w[scale]}))
+                for r, x, d, n, loss, steps, run, scale in updates]
+    payloads += [("A", mutate(encode(update()), *e)) for e in edits]
+    for x, data in payloads:
+        refused, before = ca.rejects.total(), dict(ca.results)
+        ca.on_update(FakeSample(keys.cloud_update(x), data))
+        assert (ca.rejects.total() == refused + 1) != (ca.results.get(x) is not before.get(x) and x in ca.results)
+    b = Bounds.from_config(ca.cfg)
+    for x, result in ca.results.items():
+        assert x in {"A", "B"} and 0 < result.density <= b.max_density and result.samples <= b.max_samples
+        assert all(np.isfinite(a).all() and np.abs(a).max() <= b.max_weight_abs for a in result.arrays.values())
+    if ca.results:
+        out = ca.strategy.aggregate_fit(ca.arrays, list(ca.results.values()), ca.cfg.federation.server_lr)
+        assert all(np.isfinite(a).all() for a in out.values())
+
+
+# ------------------------------------------------------------------------------ vehicle interactor
+
+@SUITE
+@given(thresholds=st.lists(st.tuples(st.one_of(st.none(), EXTREME), EXTREME, COUNT, st.sampled_from(["A", "B"])), max_size=8),
+       models=st.lists(st.tuples(COUNT, st.sampled_from([0.1, 1e4]), st.sampled_from(["A", "B"])), max_size=4),
+       edits=st.lists(PAYLOAD_EDIT, max_size=4))
+def test_vehicle_uses_only_plausible_models_and_thresholds(tmp_path, thresholds, models, edits):
+    vi = VehicleInteractor(config(tmp_path), FakeSession(), "A", 300.0, StopFlag(install=False))
+    vi.sim_clock, vi.resumed = 100.0, True
+    th = raw(Threshold(intersection="A", threshold=0.1, model_version=1, discard_factor=0.1, trained_sim_time=50.0))
+    payloads = [("th", msgpack.packb(th | {"threshold": t, "trained_sim_time": tt, "train_steps": n, "intersection": x}))
+                for t, tt, n, x in thresholds]
+    good_model = raw(EdgeModel(intersection="A", version=1, weights=weights()))
+    big = raw(EdgeModel(intersection="A", version=1, weights=weights(1e4)))
+    payloads += [("model", msgpack.packb((big if s > 1e3 else good_model) | {"version": v, "intersection": x}))
+                 for v, s, x in models]
+    payloads += [("model", mutate(encode(EdgeModel(intersection="A", version=2, weights=weights())), *e)) for e in edits]
+    b = Bounds.from_config(vi.cfg)
+    for what, data in payloads:
+        refused, policy = vi.rejects.total(), vi.policy
+        vi.threshold = "unset"
+        (vi.on_threshold if what == "th" else vi.on_model)(data)
+        taken = vi.threshold != "unset" if what == "th" else vi.policy is not policy
+        assert vi.rejects.total() - refused == (0 if taken else 1) or (what == "model" and not taken and vi.rejects.total() == refused
+                                                                       and vi.model_version > 0)  # an older version: kept ours
+        if what == "th":
+            if not taken:
+                vi.threshold = None
+            assert vi.threshold is None or 0 <= vi.threshold <= b.max_loss
+        assert 0 <= vi.trained_sim_time <= vi.sim_clock + vi.cfg.limits.clock_slack_s
+    if vi.policy is not None:
+        out = vi.policy(np.zeros((3, 24), dtype=np.float32))
+        assert np.isfinite(out).all() and (np.abs(out) <= 3).all()
