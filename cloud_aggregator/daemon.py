@@ -105,6 +105,8 @@ class CloudAggregator:
                 problem = "round_not_open"
             if problem is None and msg.intersection not in self.alive_trainers | self.expected:
                 problem = "unknown_intersection"
+            if problem is None and msg.intersection in self.results:
+                problem = "duplicate_update"  # the first update of a round counts; a replayed or forged second does not
             if problem is None:
                 self.results[msg.intersection] = FitResult(msg.intersection, arrays, msg.density, msg.samples, msg.train_loss)
         if problem is not None:

@@ -163,6 +163,7 @@ class LimitsParams(_Section):
     max_sim_time_s: float = Field(1e8, gt=0, description="largest simulated time any message may carry (s)")
     max_weight_abs: float = Field(1e3, gt=0, description="largest |weight| a received model may hold")
     max_round_step: int = Field(3, ge=1, description="a trainer joins rounds at most this far past the last it took part in")
+    max_version_step: int = Field(1000, ge=1, description="a vehicle takes edge models at most this many versions past its own")
     max_deadline_s: float = Field(86_400.0, gt=0, description="longest round deadline a RoundStart may ask for (s)")
     clock_slack_s: float = Field(5.0, ge=0, description="how far past trained time + max_lead_s a vehicle clock may run (s)")
     max_inbox: int = Field(100_000, ge=1, description="experiences a trainer buffers between store writes; more are refused")

@@ -21,6 +21,7 @@ ROLE_CA = "aggregator"
 
 CLOUD_ROUND = f"{PREFIX}/cloud/round"
 ALIVE_ALL = f"{PREFIX}/alive/**"
+STATS_ALL = f"{PREFIX}/stats/**"
 
 
 def check_id(value: object, what: str = "id") -> str:
@@ -93,6 +94,11 @@ def alive_role(role: str) -> str:
 def alive(role: str, node_id: str) -> str:
     """Liveliness token key of one running node."""
     return f"{PREFIX}/alive/{check_id(role, 'role')}/{check_id(node_id, 'node id')}"
+
+
+def stats(role: str, node_id: str) -> str:
+    """A daemon's counters (refusals included), served as JSON by a queryable: what `ducf status` shows."""
+    return f"{PREFIX}/stats/{check_id(role, 'role')}/{check_id(node_id, 'node id')}"
 
 
 def _parse(regex: re.Pattern[str], key: object, what: str) -> tuple[str, ...]:

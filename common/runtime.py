@@ -189,6 +189,22 @@ def open_with_retry(cfg: DUCFConfig, stop: StopFlag, timeout_s: float | None, lo
                 waiting = True
 
 
+def serve_stats(session, daemon):
+    """Answer gets on ``ducf/stats/{role}/{id}`` with the daemon's counters as JSON (``ducf status`` reads them)."""
+    from common import keys
+
+    first = daemon.stats()
+    key = keys.stats(first["role"], first.get("intersection") or "cloud")
+
+    def reply(query) -> None:
+        try:
+            query.reply(key, json.dumps(daemon.stats(), default=str).encode())
+        except Exception as exc:  # a callback must not raise into Zenoh; the stats are best effort
+            logging.getLogger("ducf").debug("stats query failed: %s", exc)
+
+    return session.declare_queryable(key, reply)
+
+
 def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None) -> None:
     """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats.
 
@@ -203,8 +219,10 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     session = open_with_retry(cfg, stop, connect_timeout_s, logger)
     code = EXIT_OK
     daemon = None
+    stats_queryable = None
     try:
         daemon = build(session, stop)
+        stats_queryable = serve_stats(session, daemon)
         daemon.run()
     except typer.Exit:
         raise
@@ -218,6 +236,8 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         logger.exception("crashed")
         code = EXIT_ERROR
     finally:
+        if stats_queryable is not None:
+            stats_queryable.undeclare()
         if daemon is not None:
             write_json(stats, daemon.stats())
         session.close()

@@ -5,13 +5,14 @@ from __future__ import annotations
 import typer
 
 from cloud_aggregator.cli import aggregator
+from deploy.chaos import chaos
 from deploy.commands import router, status, up
 from edge_trainer.cli import trainer
 from vehicle_interactor.cli import vehicle
 from vehicle_interactor.sim_cli import sim
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="DUCF: density-aware federated imitation learning over Zenoh.")
-for command in (up, sim, vehicle, trainer, aggregator, router, status):
+for command in (up, sim, vehicle, trainer, aggregator, router, status, chaos):
     app.command()(command)
 
 

@@ -11,6 +11,7 @@ CN             may
 =============  ===========================================================================
 vehicle-x      put ``ducf/edge/x/vehicle/*/experience``, x's batch, clock and metrics;
                subscribe to / get x's model and threshold;
+               serve its counters ``ducf/stats/vehicle/x``;
                hold the token ``ducf/alive/vehicle/x``
 trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's model and threshold;
                subscribe to x's experience (single and batched) and clock, and to the
@@ -18,7 +19,7 @@ trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's m
 aggregator     the only one to put ``ducf/cloud/round`` and ``ducf/cloud/model`` and to
                serve them (it may also subscribe to them); subscribe to
                ``ducf/cloud/update/*`` and every edge's metrics; hold ``ducf/alive/aggregator/*``
-monitor        subscribe to every edge's metrics
+monitor        subscribe to every edge's metrics; get every tier's counters ``ducf/stats/**``
 everyone       watch liveliness ``ducf/alive/**`` (who is up is no secret)
 =============  ===========================================================================
 
@@ -100,10 +101,10 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
             publish=(keys.CLOUD_ROUND, keys.cloud_model()),
             # its own round and model too: a standby aggregator or a tool holding its key may follow them
             subscribe=(keys.cloud_update_all(), keys.edge_metrics_all(), keys.CLOUD_ROUND, keys.cloud_model()),
-            serve=(keys.CLOUD_ROUND, keys.cloud_model()),
+            serve=(keys.CLOUD_ROUND, keys.cloud_model(), keys.stats(keys.ROLE_CA, "cloud")),
             tokens=(f"{keys.PREFIX}/alive/{keys.ROLE_CA}/*",),  # whatever id it runs under
         ),
-        CN_MONITOR: Grant(subscribe=(keys.edge_metrics_all(),)),
+        CN_MONITOR: Grant(subscribe=(keys.edge_metrics_all(),), query=(keys.STATS_ALL,)),
     }
     for x in xs:
         grants[trainer_cn(x)] = Grant(
@@ -111,13 +112,14 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
             subscribe=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x),
                        keys.CLOUD_ROUND, keys.cloud_model()),
             query=(keys.CLOUD_ROUND, keys.cloud_model()),
-            serve=(keys.edge_model(x), keys.edge_threshold(x)),
+            serve=(keys.edge_model(x), keys.edge_threshold(x), keys.stats(keys.ROLE_ET, x)),
             tokens=(keys.alive(keys.ROLE_ET, x),),
         )
         grants[vehicle_cn(x)] = Grant(
             publish=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)),
             subscribe=(keys.edge_model(x), keys.edge_threshold(x)),
             query=(keys.edge_model(x), keys.edge_threshold(x)),
+            serve=(keys.stats(keys.ROLE_VI, x),),
             tokens=(keys.alive(keys.ROLE_VI, x),),
         )
     return grants

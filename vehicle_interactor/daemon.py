@@ -110,8 +110,14 @@ class VehicleInteractor:
             return self.rejects.refuse("edge_model", problem, f"version={msg.version}")
         policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
         with self._lock:
-            if msg.version >= self.model_version:
+            # the first model may have any version (we may have restarted); later ones move on in bounded steps,
+            # so a forged huge version cannot pin us to it
+            if self.policy is not None and msg.version > self.model_version + self.cfg.limits.max_version_step:
+                problem = "version_out_of_step"
+            elif msg.version >= self.model_version:
                 self.policy, self.model_version = policy, msg.version
+        if problem is not None:
+            return self.rejects.refuse("edge_model", problem, f"version={msg.version} have={self.model_version}")
         event(log, "model_received", version=msg.version)
 
     def on_threshold(self, payload) -> None:

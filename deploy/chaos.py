@@ -1,0 +1,164 @@
+"""`ducf chaos`: a hostile peer for testing a running federation (chaos engineering, bounded).
+
+It joins a router like any client, listens to the live DUCF traffic it can see, and republishes on
+the same keys what an attacker or a buggy peer could send: *valid-looking extremes* (copies of live
+messages that still decode — checksums recomputed — with values such as round 10⁹, rule action
+1e39, density 1e308, clocks at 1e300, weights scaled 10⁴ or sign-flipped, a foreign run id) and
+*garbage* (truncated, bit-flipped, NaN-laden, 8 MB blobs). The mutations are pure functions of a
+payload and a generator; the runner stops by itself after ``count`` messages or ``seconds``.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import threading
+import time
+from collections.abc import Callable
+from typing import Annotated
+
+import msgpack
+import numpy as np
+import typer
+
+from common.messages import WireTensor, weights_checksum
+from common.runtime import ConfigOpt, ConnectOpt, SetOpt, daemon_config, fail, setup_logging
+
+log = logging.getLogger("ducf.chaos")
+MAX_TEMPLATES = 64  # newest live payload per key kind, at most this many kinds
+EXTREME_FLOATS = (1e39, -1e39, 1e300, -1e300, 1e308, 5e8, -1.0, 3.0001)
+EXTREME_INTS = (10**9, 2**62, 2**63 - 1, 0)
+
+
+def _rewrite_weights(weights: dict, rng: random.Random) -> dict:
+    """The same tensors scaled by 10⁴, sign-flipped or filled with 1e30, with a checksum that matches."""
+    factor = rng.choice((1e4, -1.0, 100.0))
+    tensors = {}
+    for name, t in weights.get("tensors", {}).items():
+        data = np.frombuffer(t["data"], dtype="<f4").astype(np.float64) * factor
+        tensors[name] = dict(t, data=np.clip(data, -1e30, 1e30).astype("<f4").tobytes())
+    typed = {n: WireTensor(shape=tuple(t["shape"]), data=t["data"]) for n, t in tensors.items()}
+    return {"tensors": tensors, "checksum": weights_checksum(typed)}
+
+
+def extreme_copy(payload: bytes, rng: random.Random) -> bytes | None:
+    """A copy of a live DUCF message that decodes and passes the schema but claims absurd values."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    fields = [k for k, v in obj.items() if k not in ("schema_version", "kind", "intersection", "vehicle_id")
+              and (isinstance(v, (int, float, bytes, dict)) and not isinstance(v, bool) or k == "run_id")]
+    for key in rng.sample(fields, k=min(len(fields), rng.randint(1, 2))):
+        value = obj[key]
+        if key == "run_id":
+            obj[key] = "%016x" % rng.getrandbits(64)
+        elif key == "weights" and isinstance(value, dict):
+            obj[key] = _rewrite_weights(value, rng)
+        elif isinstance(value, bytes) and len(value) % 4 == 0:  # states: float32 bytes
+            obj[key] = np.full(len(value) // 4, rng.choice(EXTREME_FLOATS), dtype="<f4").tobytes()
+        elif isinstance(value, int):
+            obj[key] = rng.choice(EXTREME_INTS)
+        elif isinstance(value, float):
+            obj[key] = rng.choice(EXTREME_FLOATS)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def garbage_copy(payload: bytes, rng: random.Random) -> bytes:
+    """A payload that must not decode: truncated, bit-flipped, NaN-laden, or an 8 MB blob."""
+    how = rng.randrange(5)
+    if how == 0:
+        return payload[: rng.randrange(max(len(payload), 1))]
+    if how == 1:
+        i = rng.randrange(max(len(payload), 1))
+        return payload[:i] + bytes([payload[i] ^ (1 << rng.randrange(8))]) + payload[i + 1:] if payload else b"\xff"
+    if how == 2:
+        try:
+            obj = msgpack.unpackb(payload, raw=False)
+            if isinstance(obj, dict):
+                obj.update({k: float("nan") for k, v in obj.items() if isinstance(v, float)})
+                return msgpack.packb(obj, use_bin_type=True)
+        except Exception:
+            pass
+        return b"\xc1"
+    if how == 3:
+        return rng.randbytes(8 * 1024 * 1024)
+    return rng.randbytes(rng.randrange(1, 512))
+
+
+class HostilePeer:
+    """Learns live payloads from a subscription on ``ducf/**`` and republishes mutated copies."""
+
+    def __init__(self, session, seed: int = 0, extreme_share: float = 0.6) -> None:
+        self.session, self.rng, self.extreme_share = session, random.Random(seed), extreme_share
+        self.templates: dict[str, tuple[str, bytes]] = {}  # key kind → (key, payload)
+        self.sent = {"extreme": 0, "garbage": 0}
+        self._lock = threading.Lock()
+
+    def learn(self, sample) -> None:
+        key = str(sample.key_expr)
+        if key.startswith(("ducf/alive", "ducf/stats")):
+            return
+        kind = "/".join(p for p in key.split("/") if not p.startswith("e") or not p[1:2].isdigit())
+        with self._lock:
+            if kind in self.templates or len(self.templates) < MAX_TEMPLATES:
+                self.templates[kind] = (key, sample.payload.to_bytes())
+
+    def send_one(self) -> bool:
+        with self._lock:
+            if not self.templates:
+                return False
+            key, payload = self.templates[self.rng.choice(sorted(self.templates))]
+        extreme = self.rng.random() < self.extreme_share
+        data = extreme_copy(payload, self.rng) if extreme else garbage_copy(payload, self.rng)
+        if data is None:
+            return False
+        self.session.put(key, data)
+        self.sent["extreme" if extreme else "garbage"] += 1
+        return True
+
+    def run(self, count: int, seconds: float, rate_hz: float, stop: Callable[[], bool] = lambda: False) -> dict:
+        """Send up to ``count`` messages at ``rate_hz`` for at most ``seconds``; returns what was sent."""
+        sub = self.session.declare_subscriber("ducf/**", self.learn)
+        deadline = time.monotonic() + seconds
+        try:
+            while sum(self.sent.values()) < count and time.monotonic() < deadline and not stop():
+                self.send_one()
+                time.sleep(1.0 / rate_hz)
+        finally:
+            sub.undeclare()
+        log.info("chaos_done %s", " ".join(f"{k}={v}" for k, v in self.sent.items()))
+        return dict(self.sent)
+
+
+def chaos(
+    connect: ConnectOpt = None,
+    count: Annotated[int, typer.Option(help="messages to send at most")] = 2000,
+    seconds: Annotated[float, typer.Option(help="seconds to run at most")] = 60.0,
+    rate: Annotated[float, typer.Option(help="messages per second")] = 100.0,
+    seed: Annotated[int, typer.Option(help="seed of the mutations")] = 0,
+    extreme_share: Annotated[float, typer.Option(help="share of valid-looking extremes (the rest is garbage)")] = 0.6,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Publish hostile copies of the live DUCF traffic (extremes that decode, and garbage), then stop.
+
+    For testing a deployment's trust boundary on a router you run; never point it at one you don't.
+    """
+    import zenoh
+
+    from common.zenoh_session import make_config
+
+    setup_logging(False, "INFO")
+    if count < 1 or seconds <= 0 or rate <= 0 or not 0 <= extreme_share <= 1:
+        fail("--count, --seconds and --rate must be positive and --extreme-share in [0, 1]")
+    cfg = daemon_config(config, set_, connect)
+    try:
+        session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=5.0))
+    except Exception as exc:
+        fail(f"no router at {list(cfg.zenoh.connect)}: {exc}", code=3)
+    with session:
+        sent = HostilePeer(session, seed, extreme_share).run(count, seconds, rate)
+    typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()))
