@@ -18,7 +18,7 @@
 
 services:
   zenohd:
-    command: ["-c", "/etc/zenoh/zenohd-secure.json5"]
+    command: ["-c", "/etc/zenoh/zenohd-secure.json5", "--adminspace-permissions", "none"]
     volumes:
       - ./zenohd-secure.json5:/etc/zenoh/zenohd-secure.json5:ro
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro

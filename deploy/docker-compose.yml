@@ -48,7 +48,9 @@ services:
   zenohd:
     image: eclipse/zenoh:1.10.2   # the eclipse-zenoh Python package's version
     restart: unless-stopped
-    command: ["-c", "/etc/zenoh/zenohd.json5"]
+    # zenohd turns its admin space (@/**: sessions, links, metrics) on read-only whatever the config
+    # says; no DUCF process reads it, so nobody may.
+    command: ["-c", "/etc/zenoh/zenohd.json5", "--adminspace-permissions", "none"]
     environment:
       RUST_LOG: info
     volumes:

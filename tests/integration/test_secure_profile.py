@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import queue
-import shutil
-import subprocess
 import time
 from contextlib import ExitStack
 from pathlib import Path
@@ -22,32 +20,25 @@ from common import keys
 from common.config import ZenohParams
 from common.zenoh_session import free_tcp_port, get_latest, make_config, wait_matching
 from deploy.secure_profile import client_tls_config, to_zenoh_config, trainer_cn, vehicle_cn, write_secure_router_config
+from tests.integration.harness import make_certs
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
-MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "make_certs.sh"
 INTERSECTIONS = ["A", "B"]
 ARRIVE_S = 5.0   # how long a message that must arrive may take
 DENIED_S = 1.5   # how long we watch for a message that must never arrive
 CONNECT_S = 1.5  # how long a client that must be refused may try
 
 
-def _make_certs(out: Path, *intersections: str) -> Path:
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed: deploy/make_certs.sh needs it to make the test certificates")
-    subprocess.run(["bash", str(MAKE_CERTS), str(out), *intersections], check=True, capture_output=True, timeout=60)
-    return out
-
-
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
-    return _make_certs(tmp_path_factory.mktemp("certs"), *INTERSECTIONS)
+    return make_certs(tmp_path_factory.mktemp("certs"), *INTERSECTIONS)
 
 
 @pytest.fixture(scope="module")
 def rogue_certs(tmp_path_factory) -> Path:
     """Another CA's certificates, with the very same common names."""
-    return _make_certs(tmp_path_factory.mktemp("rogue"), "A")
+    return make_certs(tmp_path_factory.mktemp("rogue"), "A")
 
 
 @pytest.fixture(scope="module")

@@ -2,41 +2,30 @@
 
 from __future__ import annotations
 
-import shutil
-import subprocess
-from pathlib import Path
-
 import pytest
 import zenoh
 
 from common.zenoh_session import free_tcp_port
 from deploy.launcher import Processes
-from deploy.secure_profile import client_overrides, to_zenoh_config, trainer_cn, vehicle_cn, write_secure_router_config
-from tests.integration.harness import FAST, log_events
+from deploy.secure_profile import to_zenoh_config, trainer_cn, vehicle_cn, write_secure_router_config
+from tests.integration.harness import FAST, log_events, make_certs, tls_sets
 
 pytestmark = pytest.mark.integration
-MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "make_certs.sh"
 
 
 def test_tiers_train_over_mtls(tmp_path):
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed: deploy/make_certs.sh needs it")
-    certs = tmp_path / "certs"
-    subprocess.run(["bash", str(MAKE_CERTS), str(certs), "A", "B"], check=True, capture_output=True, timeout=60)
+    certs = make_certs(tmp_path / "certs", "A", "B")
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     conf = write_secure_router_config(certs, endpoint, ["A", "B"])
     sets = [*FAST, "federation.rounds=2", "federation.expected_trainers=2", f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
 
-    def tls(cn: str) -> list[str]:
-        return [arg for item in client_overrides(certs, cn) for arg in ("--set", item)]
-
     with zenoh.open(to_zenoh_config(conf)):
         procs = Processes(tmp_path, endpoint, sets, None)
         try:
-            procs.start("aggregator", "aggregator", *tls("aggregator"))
+            procs.start("aggregator", "aggregator", *tls_sets(certs, "aggregator"))
             for x, density in (("A", "600"), ("B", "1800")):
-                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", density, *tls(trainer_cn(x)))
-                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", density, *tls(vehicle_cn(x)))
+                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", density, *tls_sets(certs, trainer_cn(x)))
+                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", density, *tls_sets(certs, vehicle_cn(x)))
             assert procs.tiers["aggregator"].process.wait(timeout=240) == 0
         finally:
             codes = procs.stop_all()

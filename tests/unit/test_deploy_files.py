@@ -184,6 +184,13 @@ def test_secure_override_switches_the_router_config():
     assert {t for t in m if t.startswith("/certs/")} == {"/certs/ca.pem", "/certs/router.pem", "/certs/router.key"}
 
 
+@pytest.mark.parametrize("compose", [COMPOSE, SECURE_COMPOSE], ids=["plain", "secure"])
+def test_router_command_closes_the_admin_space(compose):
+    """zenohd opens its admin space read-only whatever the config file says, unless told otherwise."""
+    command = load_compose(compose)["services"]["zenohd"]["command"]
+    assert option(command, "--adminspace-permissions") == "none", f"{compose.name}: {command}"
+
+
 # ------------------------------------------------------------------------------ router configs
 
 @pytest.mark.parametrize("name", ["zenohd.json5", "zenohd-secure.json5"])
