@@ -33,7 +33,7 @@ from common.policy import expected_shapes, make_policy, policy_arrays
 from common.runtime import StopFlag, event, wait_until
 from common.validation import Bounds, local_update_problem
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
-from cloud_aggregator.strategies import FitResult, make_strategy
+from cloud_aggregator.strategies import FitResult, make_strategy, update_norm
 
 log = logging.getLogger("ducf.aggregator")
 
@@ -190,6 +190,7 @@ class CloudAggregator:
             event(log, "quorum_missed", logging.WARNING, round=r, updates=len(results), quorum=fed.quorum)
             return False
         gammas = self.strategy.weights(results)
+        norms = {x.intersection: update_norm(self.arrays, x.arrays) for x in results}
         self.arrays = self.strategy.aggregate_fit(self.arrays, results, fed.server_lr)
         self.version += 1
         save_checkpoint(fed.checkpoint_dir, Checkpoint(round=r, arrays=self.arrays, strategy=self.strategy.name,
@@ -198,7 +199,7 @@ class CloudAggregator:
         record = {"round": r, "version": self.version, "updates": len(results),
                   "intersections": [x.intersection for x in results], "gammas": [float(g) for g in gammas],
                   "train_loss": {x.intersection: x.train_loss for x in results},
-                  "clipped": list(self.strategy.last_clipped),
+                  "update_norms": {x: round(n, 4) for x, n in norms.items()}, "clipped": list(self.strategy.last_clipped),
                   "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
         self.history.append(record)
         event(log, "round_aggregated", **record)

@@ -119,6 +119,17 @@ def trimmed_mean(arrays_list: Sequence[Arrays], trim_fraction: float) -> dict[st
     return _coordinate_wise(arrays_list, lambda stack: np.sort(stack, axis=0)[k:n - k].mean(axis=0))
 
 
+def _norm(arrays: Arrays) -> float:
+    return math.sqrt(sum(float(np.vdot(d, d)) for d in arrays.values()))
+
+
+def update_norm(global_arrays: Arrays, arrays: Arrays) -> float:
+    """‖wₙ − w‖₂ over all weights together: how far one local model moved from the global one."""
+    _check_like(global_arrays, arrays, "model")
+    return _norm({n: np.asarray(arrays[n], dtype=np.float64) - np.asarray(w, dtype=np.float64)
+                  for n, w in global_arrays.items()})
+
+
 def clip_updates(global_arrays: Arrays, arrays_list: Sequence[Arrays],
                  bound: float) -> tuple[list[Arrays], list[bool]]:
     """Each wₙ replaced by w + (wₙ − w)·min(1, bound/‖wₙ − w‖₂), the norm over all weights together,
@@ -130,7 +141,7 @@ def clip_updates(global_arrays: Arrays, arrays_list: Sequence[Arrays],
     for i, arrays in enumerate(arrays_list):
         _check_like(global_arrays, arrays, f"model {i}")
         delta = {n: np.asarray(arrays[n], dtype=np.float64) - w for n, w in start.items()}
-        norm = math.sqrt(sum(float(np.vdot(d, d)) for d in delta.values()))
+        norm = _norm(delta)
         clipped.append(norm > bound)
         out.append({n: (w + delta[n] * (bound / norm)).astype(np.float32) for n, w in start.items()}
                    if norm > bound else arrays)

@@ -15,14 +15,14 @@ import random
 import threading
 import time
 from collections.abc import Callable
-from typing import Annotated
+from typing import Annotated, Optional
 
 import msgpack
 import numpy as np
 import typer
 
 from common.messages import WireTensor, weights_checksum
-from common.runtime import ConfigOpt, ConnectOpt, SetOpt, daemon_config, fail, setup_logging
+from common.runtime import ConfigOpt, ConnectOpt, SetOpt, StopFlag, daemon_config, fail, setup_logging
 
 log = logging.getLogger("ducf.chaos")
 MAX_TEMPLATES = 64  # newest live payload per key kind, at most this many kinds
@@ -133,6 +133,68 @@ class HostilePeer:
         return dict(self.sent)
 
 
+POISONS = ("sign_flip", "scale100", "density_lie")
+
+
+def poisoned_arrays(kind: str, global_arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """What a Byzantine trainer sends back for ``global_arrays``: −w, 100·w, or w unchanged (a lazy trainer
+    whose only lie is its density)."""
+    factor = {"sign_flip": -1.0, "scale100": 100.0, "density_lie": 1.0}[kind]
+    return {n: (a * factor).astype(np.float32) for n, a in global_arrays.items()}
+
+
+class PoisonedTrainer:
+    """A Byzantine edge trainer: alive under ``trainer/{x}``, it answers every round of the run it sees
+    with a poisoned LocalUpdate (:func:`poisoned_arrays`), claiming ``density`` veh/lane/hour."""
+
+    def __init__(self, session, intersection: str, kind: str, density: float) -> None:
+        if kind not in POISONS:
+            raise ValueError(f"unknown poison {kind!r}; choose one of {', '.join(POISONS)}")
+        self.session, self.x, self.kind, self.density = session, intersection, kind, density
+        self.answered: set[tuple[str, int]] = set()
+        self._pending: list[bytes] = []
+        self._lock = threading.Lock()
+
+    def on_round(self, sample) -> None:
+        with self._lock:
+            self._pending.append(sample.payload.to_bytes())
+
+    def answer(self, payload: bytes) -> None:
+        from common import keys
+        from common.codec import CodecError, decode, encode, weights_to_wire, wire_to_arrays
+        from common.messages import LocalUpdate, RoundStart
+
+        try:
+            msg = decode(payload, RoundStart)
+        except CodecError:
+            return
+        if (msg.run_id, msg.round) in self.answered:
+            return
+        self.answered.add((msg.run_id, msg.round))
+        update = LocalUpdate(run_id=msg.run_id, round=msg.round, intersection=self.x, density=self.density, samples=1000,
+                             train_loss=0.01, steps=1, weights=weights_to_wire(poisoned_arrays(self.kind, wire_to_arrays(msg.weights))))
+        self.session.put(keys.cloud_update(self.x), encode(update))
+        log.info("poisoned_update round=%d kind=%s density=%g", msg.round, self.kind, self.density)
+
+    def run(self, seconds: float, stop: Callable[[], bool] = lambda: False) -> int:
+        from common import keys
+
+        sub = self.session.declare_subscriber(keys.CLOUD_ROUND, self.on_round)
+        token = self.session.liveliness().declare_token(keys.alive(keys.ROLE_ET, self.x))
+        deadline = time.monotonic() + seconds
+        try:
+            while time.monotonic() < deadline and not stop():
+                with self._lock:
+                    pending, self._pending = self._pending, []
+                for payload in pending:
+                    self.answer(payload)
+                time.sleep(0.05)
+        finally:
+            token.undeclare()
+            sub.undeclare()
+        return len(self.answered)
+
+
 def chaos(
     connect: ConnectOpt = None,
     count: Annotated[int, typer.Option(help="messages to send at most")] = 2000,
@@ -140,10 +202,14 @@ def chaos(
     rate: Annotated[float, typer.Option(help="messages per second")] = 100.0,
     seed: Annotated[int, typer.Option(help="seed of the mutations")] = 0,
     extreme_share: Annotated[float, typer.Option(help="share of valid-looking extremes (the rest is garbage)")] = 0.6,
+    poison: Annotated[Optional[str], typer.Option(help=f"instead: act as a Byzantine trainer ({', '.join(POISONS)})")] = None,
+    intersection: Annotated[str, typer.Option(help="the Byzantine trainer's intersection id")] = "Z",
+    density: Annotated[float, typer.Option(help="the density the Byzantine trainer claims")] = 2100.0,
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Publish hostile copies of the live DUCF traffic (extremes that decode, and garbage), then stop.
+    """Publish hostile copies of the live DUCF traffic (extremes that decode, and garbage), then stop;
+    or, with --poison, take part in every round for --seconds as a Byzantine trainer.
 
     For testing a deployment's trust boundary on a router you run; never point it at one you don't.
     """
@@ -154,11 +220,18 @@ def chaos(
     setup_logging(False, "INFO")
     if count < 1 or seconds <= 0 or rate <= 0 or not 0 <= extreme_share <= 1:
         fail("--count, --seconds and --rate must be positive and --extreme-share in [0, 1]")
+    if poison is not None and poison not in POISONS:
+        fail(f"--poison must be one of {', '.join(POISONS)}, got {poison!r}")
     cfg = daemon_config(config, set_, connect)
     try:
         session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=5.0))
     except Exception as exc:
         fail(f"no router at {list(cfg.zenoh.connect)}: {exc}", code=3)
+    stop = StopFlag()
     with session:
-        sent = HostilePeer(session, seed, extreme_share).run(count, seconds, rate)
+        if poison is not None:
+            rounds = PoisonedTrainer(session, intersection, poison, density).run(seconds, stop=lambda: bool(stop))
+            typer.echo(f"poisoned_rounds={rounds}")
+            return
+        sent = HostilePeer(session, seed, extreme_share).run(count, seconds, rate, stop=lambda: bool(stop))
     typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()))

@@ -273,3 +273,12 @@ def test_one_outlier_moves_the_robust_targets_only_within_the_honest_spread(magn
     bounded = DensityStrategy(update_norm_bound=2.0)  # ≥ every honest model's L2 distance (≤ √4 · 1)
     assert distance(bounded) <= 2.0 + 1e-5
     assert bounded.last_clipped == ["x5"]
+
+
+def test_update_norm_by_hand():
+    from cloud_aggregator.strategies import update_norm
+
+    w = {"a": np.zeros(2), "b": np.ones(1)}
+    assert update_norm(w, {"a": np.array([3.0, 0.0]), "b": np.array([5.0])}) == pytest.approx(5.0)  # √(9 + 16)
+    with pytest.raises(ValueError, match="shape"):
+        update_norm(w, {"a": np.zeros(3), "b": np.ones(1)})
