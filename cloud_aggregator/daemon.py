@@ -29,7 +29,7 @@ from common import keys
 from common.codec import RejectCounter, encode, weights_to_wire, wire_to_arrays
 from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
-from common.policy import expected_shapes, make_policy, policy_arrays
+from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag, event, wait_until
 from common.validation import Bounds, local_update_problem
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
@@ -73,7 +73,7 @@ class CloudAggregator:
         ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes, self.bounds.max_weight_abs,
                                       on_quarantine=lambda path, why: self.rejects.refuse("checkpoint", "quarantined", why))
         if ckpt is None:
-            self.arrays = policy_arrays(make_policy(cfg.learning.seed, cfg.learning.hidden))
+            self.arrays = initial_arrays(cfg.learning.seed, cfg.learning.hidden)
             self.next_round, self.version = 0, 0
         else:
             self.arrays, self.next_round, self.version = ckpt.arrays, ckpt.round + 1, ckpt.version

@@ -1,9 +1,11 @@
 """The one policy network (DESIGN.md §4; paper Table "Parameters for Neural Networks").
 
 ``Linear(24,h) → LayerNorm → ReLU → Linear(h,h) → LayerNorm → ReLU → Linear(h,1) → 3·tanh``: the
-output lies in the acceleration range [−3, 3] m/s² by construction. The edge trainer trains it in
-torch, the aggregator checks shapes against it, and the vehicle interactor runs :class:`NumpyPolicy`,
-the same forward pass in numpy, every 0.1 s step (no torch on that path).
+output lies in the acceleration range [−3, 3] m/s² by construction. This module is numpy only: the
+names and shapes every weight set must match, the initial weights (:func:`initial_arrays`), and
+:class:`NumpyPolicy`, the forward pass the vehicle interactor runs every 0.1 s step — so vehicles and
+the aggregator never import torch. The edge trainer trains the same network in torch
+(:mod:`edge_trainer.policy_net`; a test checks both forward passes agree).
 
 State layout (d = 24, fixed by the wire format): ego [position = signed distance to the intersection
 centre (m; 150 at entry, decreasing), velocity (m/s), acceleration (m/s²), last action (m/s²)], then
@@ -17,10 +19,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-import torch
-from torch import nn
 
-from common.codec import check_shapes, wire_to_arrays, weights_to_wire
+from common.codec import check_shapes, wire_to_arrays
 from common.messages import STATE_DIM, WireWeights
 
 ACTION_SCALE = 3.0  # = a_max = −a_min (m/s²)
@@ -31,7 +31,7 @@ FEATURE_SCALE.setflags(write=False)
 
 
 def expected_shapes(hidden: int = 64) -> dict[str, tuple[int, ...]]:
-    """Parameter names and shapes of :class:`PolicyNet` (what every weight set must match)."""
+    """Parameter names and shapes of the policy (what every weight set must match)."""
     return {
         "fc1.weight": (hidden, STATE_DIM), "fc1.bias": (hidden,),
         "norm1.weight": (hidden,), "norm1.bias": (hidden,),
@@ -41,49 +41,21 @@ def expected_shapes(hidden: int = 64) -> dict[str, tuple[int, ...]]:
     }
 
 
-class PolicyNet(nn.Module):
-    """π(s): states of shape (..., 24) to accelerations of shape (...)."""
-
-    def __init__(self, hidden: int = 64) -> None:
-        super().__init__()
-        self.hidden = hidden
-        self.register_buffer("inv_scale", torch.from_numpy(1.0 / FEATURE_SCALE), persistent=False)
-        self.fc1, self.norm1 = nn.Linear(STATE_DIM, hidden), nn.LayerNorm(hidden, eps=LAYER_NORM_EPS)
-        self.fc2, self.norm2 = nn.Linear(hidden, hidden), nn.LayerNorm(hidden, eps=LAYER_NORM_EPS)
-        self.out = nn.Linear(hidden, 1)
-
-    def forward(self, states: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.norm1(self.fc1(states * self.inv_scale)))
-        x = torch.relu(self.norm2(self.fc2(x)))
-        return ACTION_SCALE * torch.tanh(self.out(x)).squeeze(-1)
-
-
-def make_policy(seed: int, hidden: int = 64) -> PolicyNet:
-    """A freshly initialised policy, the same for the same seed; the global torch RNG is left alone."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return PolicyNet(hidden)
-
-
-def policy_arrays(net: PolicyNet) -> dict[str, np.ndarray]:
-    """The parameters as float32 numpy arrays (copies, on the CPU)."""
-    return {name: t.detach().cpu().numpy().astype(np.float32) for name, t in net.state_dict().items()}
-
-
-def load_arrays(net: PolicyNet, arrays: Mapping[str, np.ndarray]) -> PolicyNet:
-    """Copy ``arrays`` into ``net`` in place (keeps its device and optimizer); CodecError on a shape mismatch."""
-    check_shapes({n: np.shape(a) for n, a in arrays.items()}, expected_shapes(net.hidden))
-    net.load_state_dict({n: torch.as_tensor(np.asarray(a, dtype=np.float32)) for n, a in arrays.items()})
-    return net
-
-
-def policy_to_wire(net: PolicyNet) -> WireWeights:
-    return weights_to_wire(policy_arrays(net))
-
-
-def policy_from_wire(wire: WireWeights, hidden: int = 64) -> PolicyNet:
-    """A new policy holding exactly the received weights; CodecError unless names and shapes match."""
-    return load_arrays(PolicyNet(hidden), wire_to_arrays(wire, expected_shapes(hidden)))
+def initial_arrays(seed: int, hidden: int = 64) -> dict[str, np.ndarray]:
+    """A fresh policy's weights, the same for the same seed: torch's default ``nn.Linear`` initialisation
+    (weights and biases uniform in ±1/√fan_in) and LayerNorm's (gain 1, bias 0), drawn with numpy so
+    the aggregator and the vehicles never need torch."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, shape in expected_shapes(hidden).items():
+        layer, kind = name.split(".")
+        if layer.startswith("norm"):
+            out[name] = np.full(shape, 1.0 if kind == "weight" else 0.0, dtype=np.float32)
+        else:
+            fan_in = expected_shapes(hidden)[f"{layer}.weight"][1]
+            bound = 1.0 / np.sqrt(fan_in)
+            out[name] = rng.uniform(-bound, bound, size=shape).astype(np.float32)
+    return out
 
 
 def _layer_norm(h: np.ndarray, gain: np.ndarray, bias: np.ndarray) -> np.ndarray:
@@ -93,7 +65,7 @@ def _layer_norm(h: np.ndarray, gain: np.ndarray, bias: np.ndarray) -> np.ndarray
 
 
 class NumpyPolicy:
-    """The :class:`PolicyNet` forward pass in float32 numpy, for the vehicle interactor's per-step inference."""
+    """The policy's forward pass in float32 numpy, for the vehicle interactor's per-step inference."""
 
     def __init__(self, weights: WireWeights | Mapping[str, np.ndarray], hidden: int = 64) -> None:
         shapes = expected_shapes(hidden)

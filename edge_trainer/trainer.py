@@ -16,7 +16,8 @@ import torch
 
 from common.codec import CodecError
 from common.config import LearningParams
-from common.policy import STATE_DIM, PolicyNet, load_arrays, make_policy, policy_arrays
+from common.messages import STATE_DIM
+from edge_trainer.policy_net import PolicyNet, load_arrays, make_policy, policy_arrays
 
 log = logging.getLogger(__name__)
 

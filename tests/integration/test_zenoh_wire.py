@@ -10,10 +10,10 @@ import pytest
 import zenoh
 
 from common import keys
-from common.codec import decode, encode
+from common.codec import decode, encode, weights_to_wire
 from common.config import ZenohParams
 from common.messages import EdgeModel, Experience
-from common.policy import NumpyPolicy, make_policy, policy_to_wire
+from common.policy import NumpyPolicy, initial_arrays
 from common.zenoh_session import (
     declare_publisher, embedded_router, free_tcp_port, get_latest, open_session, run_embedded_router,
     wait_matching,
@@ -27,7 +27,7 @@ def test_pub_sub_and_get_through_embedded_router():
     client = ZenohParams(connect=(endpoint,))
     exp = Experience(intersection="x1", vehicle_id="v1", state=np.arange(24.0), rule_action=0.5, model_version=1,
                      sim_time=0.1, loss=None)
-    model = EdgeModel(intersection="x1", version=1, weights=policy_to_wire(make_policy(0)))
+    model = EdgeModel(intersection="x1", version=1, weights=weights_to_wire(initial_arrays(0)))
     received: queue.Queue = queue.Queue()
 
     def on_sample(sample: zenoh.Sample) -> None:

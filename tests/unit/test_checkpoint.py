@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, read_checkpoint, save_checkpoint
-from common.policy import expected_shapes, make_policy, policy_arrays
+from common.policy import expected_shapes, initial_arrays
 
 
 def checkpoint(round_: int) -> Checkpoint:
-    return Checkpoint(round=round_, arrays=policy_arrays(make_policy(round_)), strategy="density",
+    return Checkpoint(round=round_, arrays=initial_arrays(round_), strategy="density",
                       version=round_ + 1, extra={"late_updates": 2, "densities": {"x0": 300.0}})
 
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from common.codec import CodecError, weights_to_wire
-from common.policy import (
-    FEATURE_SCALE, STATE_DIM, NumpyPolicy, PolicyNet, expected_shapes, load_arrays, make_policy, policy_arrays,
-    policy_from_wire, policy_to_wire,
+from common.policy import FEATURE_SCALE, STATE_DIM, NumpyPolicy, expected_shapes, initial_arrays
+from edge_trainer.policy_net import (
+    PolicyNet, load_arrays, make_policy, policy_arrays, policy_from_wire, policy_to_wire,
 )
 
 
@@ -102,3 +102,16 @@ def test_numpy_policy_state_shape_checked():
     assert policy(random_states(1)[0]).shape == (1,)
     with pytest.raises(ValueError, match=r"states must have shape \(n, 24\)"):
         policy(np.zeros((3, 23)))
+
+
+def test_initial_arrays_follow_torchs_default_ranges_and_need_no_torch():
+    import subprocess
+    import sys
+
+    a, b = initial_arrays(5), initial_arrays(5)
+    assert all(np.array_equal(a[n], b[n]) for n in a) and not np.array_equal(initial_arrays(6)["fc1.weight"], a["fc1.weight"])
+    assert np.abs(a["fc1.weight"]).max() <= 1 / np.sqrt(24) and np.abs(a["fc2.weight"]).max() <= 1 / 8
+    assert (a["norm1.weight"] == 1).all() and (a["norm2.bias"] == 0).all()
+    code = ("import sys, deploy.cli, common.policy, vehicle_interactor.daemon, cloud_aggregator.daemon, deploy.chaos; "
+            "sys.exit('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "a vehicle or aggregator import pulled in torch"

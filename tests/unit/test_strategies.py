@@ -16,14 +16,14 @@ from cloud_aggregator.strategies import (
     clip_updates, coordinate_median, make_strategy, server_step, trimmed_mean, weighted_average,
 )
 from common.config import ConfigError, FederationParams, load_config
-from common.policy import make_policy, policy_arrays
+from common.policy import initial_arrays
 
 DENSITIES = (300, 900, 1500, 2100)
 SAMPLES = (1000, 3000, 4000, 2000)
 
 
 def models(n: int) -> list[dict[str, np.ndarray]]:
-    return [policy_arrays(make_policy(seed)) for seed in range(n)]
+    return [initial_arrays(seed) for seed in range(n)]
 
 
 def results() -> list[FitResult]:
@@ -41,7 +41,7 @@ def test_uniform_and_samples_weights():
 
 
 def test_aggregate_fit_is_the_hand_computed_server_step():
-    res, start = results(), policy_arrays(make_policy(99))
+    res, start = results(), initial_arrays(99)
     gamma = np.array([1, 3, 5, 7]) / 16
     for eta in (0.9, 1.0):
         new = DensityStrategy().aggregate_fit(start, res, server_lr=eta)

@@ -8,7 +8,7 @@ import pytest
 from common.codec import weights_to_wire
 from common.config import load_config
 from common.messages import Clock, EdgeMetrics, LocalUpdate, RoundStart, Threshold
-from common.policy import NumpyPolicy, expected_shapes, make_policy, policy_arrays
+from common.policy import NumpyPolicy, expected_shapes, initial_arrays
 from common.validation import (ROW_REASONS, Bounds, clock_problem, edge_metrics_problem, experience_row_problems,
                                local_update_problem, round_start_problem, threshold_problem)
 from vehicle_interactor.world import World
@@ -20,7 +20,7 @@ RUN = "0123456789abcdef"
 
 @pytest.mark.parametrize("mode", ["rule", "model", "model+rule"])
 def test_every_experience_the_world_makes_passes(mode):
-    policy = NumpyPolicy(policy_arrays(make_policy(3)))
+    policy = NumpyPolicy(initial_arrays(3))
     world = World(CFG, [300, 2100], seed=[4, 5])
     rows = 0
     for _ in range(900):
