@@ -5,10 +5,12 @@ the top level is a map, the ``kind`` and ``schema_version``, then validates stri
 (weights: dtype, data length, finiteness, checksum). Every refusal is a :class:`CodecError` with one
 line saying why, so a daemon can count, log once per kind and drop.
 
-Experience size (measured, full field names kept so any msgpack tool can read the payload): the
-state as 96 float32 bytes makes a typical message 237 bytes; as a list of 24 msgpack floats it
-would be 358 (float64) or 250 (float32) bytes, and float32 lists would also cost every other
-float its precision. So states (and batch states) travel as float32 bytes.
+Experiences, the one message sent per vehicle per step, are not msgpack but fixed binary records
+(:data:`common.messages.EXPERIENCE_RECORD`: a marker byte msgpack never uses, a version byte, model
+version, simulated time and 26 float32 values, 118 bytes for 104 bytes of content — the msgpack map
+of schema 1 took 236); :func:`decode_experiences` checks their form in a vectorized way, and
+:mod:`common.validation` their values. A receiver of the other form refuses each clearly: msgpack
+decoders see an invalid byte, this one names the msgpack map it got.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, WireTensor, WireWeights, weights_checksum
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, MESSAGE_TYPES, SCHEMA_VERSION,
+                             WireTensor, WireWeights, weights_checksum)
 
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 Msg = TypeVar("Msg")
@@ -87,6 +90,21 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
         return cls.model_validate(obj, strict=True)
     except ValidationError as exc:
         raise CodecError(f"invalid {kind}: {_one_line(exc)}") from None
+
+
+def decode_experiences(data: bytes) -> np.ndarray:
+    """The :data:`~common.messages.EXPERIENCE_RECORD` records in ``data`` (one or more), form-checked only."""
+    size = EXPERIENCE_RECORD.itemsize
+    if not data or len(data) % size:
+        first = data[:1]
+        if first and (0x80 <= first[0] <= 0x8F or first[0] in (0xDE, 0xDF)):
+            raise CodecError("experience is a msgpack map: the sender speaks experience schema 1 (upgrade it)", "wire_form")
+        raise CodecError(f"experience of {len(data)} bytes is not a whole number of {size}-byte records", "wire_form")
+    records = np.frombuffer(data, dtype=EXPERIENCE_RECORD)
+    if (records["marker"] != EXPERIENCE_MARKER).any() or (records["version"] != EXPERIENCE_WIRE_VERSION).any():
+        raise CodecError(f"experience record marker/version is not {EXPERIENCE_MARKER:#x}/{EXPERIENCE_WIRE_VERSION}",
+                         "wire_version")
+    return records
 
 
 class RejectCounter:

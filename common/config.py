@@ -119,6 +119,7 @@ class VehicleParams(_Section):
     )
     episodes: int = Field(0, ge=0, description="episodes to run; 0 runs until stopped")
     realtime: bool = Field(False, description="step at 10 Hz wall clock instead of as fast as possible")
+    batched: bool = Field(False, description="one experience_batch message per step instead of one message per vehicle")
     seed: int = 1
 
 

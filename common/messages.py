@@ -72,43 +72,6 @@ class WireWeights(_Wire):
 
 # ------------------------------------------------------------------------------- field helpers
 
-def _to_f32(value: Any, what: str) -> np.ndarray:
-    """float32 array from bytes (the wire form) or any array-like; refuses NaN/inf and overflow."""
-    if isinstance(value, (bytes, bytearray, memoryview)):
-        if len(value) % _F32.itemsize:
-            raise ValueError(f"{what} bytes length {len(value)} is not a multiple of 4")
-        array = np.frombuffer(value, dtype=_F32)
-    else:
-        with np.errstate(over="ignore"):
-            array = np.asarray(value, dtype=np.float64).astype(np.float32)
-    if not np.isfinite(array).all():
-        raise ValueError(f"{what} contains NaN or inf (or a value beyond float32)")
-    return array
-
-
-def _state(value: Any) -> tuple[float, ...]:
-    array = _to_f32(value, "state")
-    if array.shape != (STATE_DIM,):
-        raise ValueError(f"state must have {STATE_DIM} values, got shape {array.shape}")
-    return tuple(array.tolist())
-
-
-def _states(value: Any) -> tuple[tuple[float, ...], ...]:
-    array = _to_f32(value, "states")
-    if array.ndim == 1 and array.size % STATE_DIM == 0:
-        array = array.reshape(-1, STATE_DIM)
-    if array.ndim != 2 or array.shape[1] != STATE_DIM:
-        raise ValueError(f"states must have shape (n, {STATE_DIM}), got {array.shape}")
-    return tuple(map(tuple, array.tolist()))
-
-
-def _f32_bytes(value: Any) -> bytes:
-    return np.asarray(value, dtype=_F32).tobytes()
-
-
-# In memory a state is a tuple of floats (exactly float32 values); on the wire it is 96 float32 bytes.
-State = Annotated[tuple[float, ...], BeforeValidator(_state), PlainSerializer(_f32_bytes)]
-States = Annotated[tuple[tuple[float, ...], ...], BeforeValidator(_states), PlainSerializer(_f32_bytes)]
 IntersectionId = Annotated[str, AfterValidator(lambda v: check_id(v, "intersection id"))]
 VehicleId = Annotated[str, AfterValidator(lambda v: check_id(v, "vehicle id"))]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -118,47 +81,45 @@ Count = Annotated[int, Field(ge=0)]
 
 # ------------------------------------------------------------------------------------ messages
 
-class Experience(_Wire):
-    """One vehicle's (s, a_rule) at one step, with the loss it was selected on (None: no model yet)."""
+# Experience travels in a fixed binary record, not msgpack: it is the one message sent per vehicle per step.
+EXPERIENCE_MARKER = 0xC1  # a byte msgpack never uses: an older (msgpack) receiver refuses it as invalid msgpack
+EXPERIENCE_WIRE_VERSION = 1
+EXPERIENCE_VALUES = STATE_DIM + 2  # the state, the rule's action, the selection loss (NaN: none, no model yet)
+EXPERIENCE_RECORD = np.dtype([
+    ("marker", "u1"), ("version", "u1"), ("model_version", "<u4"), ("sim_time", "<f8"),
+    ("values", "<f4", (EXPERIENCE_VALUES,)),
+])  # 118 bytes for 104 bytes of float32 content; intersection and vehicle id are in the key
 
-    schema_version: Literal[2] = SCHEMA_VERSION
-    kind: Literal["experience"] = "experience"
-    intersection: IntersectionId
-    vehicle_id: VehicleId
-    state: State
-    rule_action: float
-    model_version: Count
-    sim_time: NonNeg
-    loss: NonNeg | None = None
 
-    def state_array(self) -> np.ndarray:
-        return np.asarray(self.state, dtype=np.float32)
+def experience_records(states: np.ndarray, rule_actions: np.ndarray, losses: np.ndarray | None, sim_time: float,
+                       model_version: int) -> np.ndarray:
+    """n experience records (one vehicle step each) of :data:`EXPERIENCE_RECORD`; ``losses`` None: no model yet."""
+    states = np.asarray(states, dtype=np.float32).reshape(-1, STATE_DIM)
+    n = states.shape[0]
+    records = np.zeros(n, dtype=EXPERIENCE_RECORD)
+    records["marker"], records["version"] = EXPERIENCE_MARKER, EXPERIENCE_WIRE_VERSION
+    records["model_version"], records["sim_time"] = model_version, sim_time
+    records["values"][:, :STATE_DIM] = states
+    records["values"][:, STATE_DIM] = rule_actions
+    records["values"][:, STATE_DIM + 1] = np.nan if losses is None else losses
+    return records
 
 
 class ExperienceBatch(_Wire):
-    """The optional batched mode: the fields of n experiences as parallel arrays."""
+    """The optional batched mode: every uploaded experience of one interactor step in one message."""
 
     schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["experience_batch"] = "experience_batch"
     intersection: IntersectionId
-    vehicle_ids: tuple[VehicleId, ...]
-    states: States
-    rule_actions: tuple[float, ...]
-    model_versions: tuple[Count, ...]
-    sim_times: tuple[NonNeg, ...]
-    losses: tuple[NonNeg | None, ...]
+    vehicle_ids: tuple[VehicleId, ...] = Field(max_length=100_000)
+    records: bytes = Field(strict=True)  # len(vehicle_ids) × EXPERIENCE_RECORD
 
     @model_validator(mode="after")
     def _same_lengths(self) -> "ExperienceBatch":
-        n = len(self.vehicle_ids)
-        fields = ("states", "rule_actions", "model_versions", "sim_times", "losses")
-        bad = [f"{f}={len(getattr(self, f))}" for f in fields if len(getattr(self, f)) != n]
-        if bad:
-            raise ValueError(f"batch arrays must all have {n} entries (vehicle_ids), got {', '.join(bad)}")
+        if len(self.records) != len(self.vehicle_ids) * EXPERIENCE_RECORD.itemsize:
+            raise ValueError(f"records hold {len(self.records)} bytes, {len(self.vehicle_ids)} vehicles need "
+                             f"{len(self.vehicle_ids) * EXPERIENCE_RECORD.itemsize}")
         return self
-
-    def states_array(self) -> np.ndarray:
-        return np.asarray(self.states, dtype=np.float32).reshape(-1, STATE_DIM)
 
 
 class EdgeModel(_Wire):
@@ -250,8 +211,8 @@ class GlobalModel(_Wire):
     strategy: Annotated[str, Field(min_length=1)]
 
 
-Message = Experience | ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
+Message = ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
 MESSAGE_TYPES: dict[str, type[_Wire]] = {
     cls.model_fields["kind"].default: cls
-    for cls in (Experience, ExperienceBatch, EdgeModel, Threshold, Clock, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
+    for cls in (ExperienceBatch, EdgeModel, Threshold, Clock, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
 }

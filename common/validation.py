@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from common.messages import STATE_DIM, Clock, EdgeMetrics, EdgeModel, Experience, GlobalModel, LocalUpdate, RoundStart, Threshold
+from common.messages import STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Threshold
 
 FEATURES = 4  # per vehicle in the state: position (ego) or gap (neighbour), velocity, acceleration, last action
 MAX_COUNT = 2**40  # versions, steps and counters: far beyond any real run, far below float/int trouble
@@ -86,10 +86,11 @@ def _counts_problem(*counts: int) -> str | None:
     return "count_out_of_range" if any(c > MAX_COUNT for c in counts) else None
 
 
-def experience_problem(b: Bounds, msg: Experience) -> str | None:
-    row = experience_row_problems(b, np.asarray(msg.state), np.array([msg.rule_action]), np.array([msg.sim_time]),
-                                  np.array([np.nan if msg.loss is None else msg.loss]))[0]
-    return ROW_REASONS[row] if row >= 0 else _counts_problem(msg.model_version)
+def experience_record_problems(b: Bounds, records: np.ndarray) -> np.ndarray:
+    """:func:`experience_row_problems` of :data:`~common.messages.EXPERIENCE_RECORD` records (vectorized)."""
+    values = records["values"]
+    return experience_row_problems(b, values[:, :STATE_DIM], values[:, STATE_DIM], records["sim_time"],
+                                   values[:, STATE_DIM + 1])
 
 
 def threshold_problem(b: Bounds, msg: Threshold) -> str | None:

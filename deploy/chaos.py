@@ -21,7 +21,7 @@ import msgpack
 import numpy as np
 import typer
 
-from common.messages import WireTensor, weights_checksum
+from common.messages import EXPERIENCE_MARKER, EXPERIENCE_RECORD, STATE_DIM, WireTensor, weights_checksum
 from common.runtime import ConfigOpt, ConnectOpt, SetOpt, StopFlag, daemon_config, fail, setup_logging
 
 log = logging.getLogger("ducf.chaos")
@@ -43,6 +43,17 @@ def _rewrite_weights(weights: dict, rng: random.Random) -> dict:
 
 def extreme_copy(payload: bytes, rng: random.Random) -> bytes | None:
     """A copy of a live DUCF message that decodes and passes the schema but claims absurd values."""
+    if payload[:1] == bytes([EXPERIENCE_MARKER]) and len(payload) % EXPERIENCE_RECORD.itemsize == 0:
+        records = np.frombuffer(payload, dtype=EXPERIENCE_RECORD).copy()  # a binary experience record
+        field = rng.choice(("state", "action", "loss", "sim_time"))
+        value = rng.choice(EXTREME_FLOATS)
+        with np.errstate(over="ignore"):
+            if field == "sim_time":
+                records["sim_time"] = value
+            else:
+                column = {"state": slice(0, STATE_DIM), "action": STATE_DIM, "loss": STATE_DIM + 1}[field]
+                records["values"][:, column] = value
+        return records.tobytes()
     try:
         obj = msgpack.unpackb(payload, raw=False)
     except Exception:

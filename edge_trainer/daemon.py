@@ -28,12 +28,13 @@ import numpy as np
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, encode, weights_to_wire, wire_to_arrays
+from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.config import DUCFConfig
-from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
+from common.messages import (EXPERIENCE_RECORD, STATE_DIM, Clock, EdgeModel, ExperienceBatch, LocalUpdate, RoundStart,
+                             Threshold)
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
-from common.validation import Bounds, clock_problem, experience_problem, round_start_problem
+from common.validation import ROW_REASONS, Bounds, clock_problem, experience_record_problems, round_start_problem
 from common.zenoh_session import get_latest
 from cloud_aggregator.strategies import STRATEGIES
 from edge_trainer.store import ExperienceStore
@@ -61,7 +62,8 @@ class EdgeTrainer:
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log)
-        self.inbox: deque[Experience] = deque()
+        self.inbox: deque[tuple[list[str], bytes]] = deque()  # (vehicle ids, their records), form-checked
+        self.inbox_records = 0
         self.clock = 0.0
         self.clock_run: str | None = None  # run id of the vehicle interactor whose clock we follow
         self.vehicle_counts = {"generated": 0, "uploaded": 0}
@@ -83,19 +85,42 @@ class EdgeTrainer:
 
     # ------------------------------------------------------------------ wire inputs (Zenoh threads)
     def on_experience(self, sample: zenoh.Sample) -> None:
+        """One vehicle's experience record on its own key; its values are checked when the inbox is drained."""
         payload = sample.payload.to_bytes()
-        msg = self.rejects.decode(payload, Experience, "experience")
+        x, vid = keys.parse_experience_key(sample.key_expr)
+        if x != self.x:
+            return self.rejects.refuse("experience", "key_mismatch", sample.key_expr)
+        try:
+            if len(decode_experiences(payload)) != 1:
+                return self.rejects.refuse("experience", "wire_form", "more than one record on a vehicle key")
+        except CodecError as exc:
+            return self.rejects.refuse("experience", exc.reason, exc)
+        self.enqueue([vid], payload)
+
+    def on_experience_batch(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        msg = self.rejects.decode(payload, ExperienceBatch, "experience_batch")
         if msg is None:
             return
-        if msg.intersection != self.x or keys.parse_experience_key(sample.key_expr)[1] != msg.vehicle_id:
-            return self.rejects.refuse("experience", "key_mismatch", sample.key_expr)
-        problem = experience_problem(self.bounds, msg)
-        if problem is None and len(self.inbox) >= self.cfg.limits.max_inbox:
-            problem = "inbox_full"
-        if problem is not None:
-            return self.rejects.refuse("experience", problem)
-        self.bytes_received += len(payload)
-        self.inbox.append(msg)
+        if msg.intersection != self.x:
+            return self.rejects.refuse("experience_batch", "wrong_intersection", msg.intersection)
+        try:
+            decode_experiences(msg.records)
+        except CodecError as exc:
+            return self.rejects.refuse("experience_batch", exc.reason, exc)
+        self.enqueue(list(msg.vehicle_ids), msg.records, len(payload))
+
+    def enqueue(self, vehicle_ids: list[str], records: bytes, size: int | None = None) -> None:
+        with self._lock:
+            if self.inbox_records + len(vehicle_ids) > self.cfg.limits.max_inbox:
+                full = True
+            else:
+                full = False
+                self.inbox.append((vehicle_ids, records))
+                self.inbox_records += len(vehicle_ids)
+                self.bytes_received += len(records) if size is None else size
+        if full:
+            self.rejects.refuse("experience", "inbox_full")
 
     def on_clock(self, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(sample.payload.to_bytes(), Clock, "clock")
@@ -167,6 +192,7 @@ class EdgeTrainer:
         s, x = self.session, self.x
         handles = [
             s.declare_subscriber(keys.experience_all(x), self.on_experience),
+            s.declare_subscriber(keys.experience_batch(x), self.on_experience_batch),
             s.declare_subscriber(keys.edge_clock(x), self.on_clock),
             s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
             s.declare_queryable(keys.edge_model(x), self.on_model_query),
@@ -202,19 +228,24 @@ class EdgeTrainer:
             self.store.close()
 
     def drain_inbox(self) -> None:
-        batch = []
-        while self.inbox:
-            batch.append(self.inbox.popleft())
-        if not batch:
+        """Check every queued record's values at once (vectorized), refuse the bad ones, store the rest in one transaction."""
+        with self._lock:
+            chunks, self.inbox, self.inbox_records = list(self.inbox), deque(), 0
+        if not chunks:
             return
-        self.store.add(
-            np.stack([m.state_array() for m in batch]),
-            np.array([m.rule_action for m in batch]),
-            np.array([m.sim_time for m in batch]),
-            [m.vehicle_id for m in batch],
-            np.array([np.nan if m.loss is None else m.loss for m in batch]),
-        )
-        self.received += len(batch)
+        vehicles = [v for ids, _ in chunks for v in ids]
+        records = np.frombuffer(b"".join(r for _, r in chunks), dtype=EXPERIENCE_RECORD)
+        problems = experience_record_problems(self.bounds, records)
+        for p in problems[problems >= 0]:
+            self.rejects.refuse("experience", ROW_REASONS[p])
+        ok = problems < 0
+        if not ok.any():
+            return
+        good = records[ok]
+        values = good["values"]
+        self.store.add(values[:, :STATE_DIM], values[:, STATE_DIM], good["sim_time"],
+                       [v for v, keep in zip(vehicles, ok) if keep], values[:, STATE_DIM + 1])
+        self.received += int(ok.sum())
 
     def look_up_run(self, timeout_s: float = 0.2) -> None:
         """Ask the aggregator for its open round (and so its run) when due, at most once a second."""

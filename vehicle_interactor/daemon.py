@@ -28,7 +28,7 @@ import zenoh
 from common import keys
 from common.codec import RejectCounter, encode, wire_to_arrays
 from common.config import DUCFConfig
-from common.messages import Clock, EdgeMetrics, EdgeModel, Experience, Threshold
+from common.messages import EXPERIENCE_RECORD, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, Threshold, experience_records
 from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
 from common.validation import Bounds, edge_model_problem, threshold_problem
@@ -230,23 +230,28 @@ class VehicleInteractor:
             predicted = exp.model_action if exp.model_action is not None else policy(exp.state)
             losses = (np.asarray(predicted, dtype=np.float64) - exp.rule_action) ** 2
         chosen = select_for_upload(losses, threshold)
-        for j in range(exp.state.shape[0]):
-            vid = f"e{episode}v{exp.vehicle_id[j]}"
-            if chosen is not None and not chosen[j]:
+        vids = [f"e{episode}v{v}" for v in exp.vehicle_id]
+        keep = np.ones(len(vids), dtype=bool) if chosen is None else chosen
+        for vid, k in zip(vids, keep):
+            if not k:
                 self.counters.add(vid, generated=1)
-                continue
-            msg = Experience(
-                intersection=self.x,
-                vehicle_id=vid,
-                state=exp.state[j],
-                rule_action=float(exp.rule_action[j]),
-                model_version=version,
-                sim_time=self.sim_clock,
-                loss=None if losses is None else float(losses[j]),
-            )
-            payload = encode(msg)
-            self.session.put(keys.experience(self.x, vid), payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            self.counters.add(vid, generated=1, uploaded=1, bytes_sent=len(payload))
+        if not keep.any():
+            return
+        records = experience_records(exp.state[keep], exp.rule_action[keep], None if losses is None else losses[keep],
+                                     self.sim_clock, version)
+        sent = [v for v, k in zip(vids, keep) if k]
+        block = zenoh.CongestionControl.BLOCK
+        if self.cfg.vehicle.batched:
+            payload = encode(ExperienceBatch(intersection=self.x, vehicle_ids=sent, records=records.tobytes()))
+            self.session.put(keys.experience_batch(self.x), payload, congestion_control=block)
+            share = len(payload) // len(sent)
+            for vid in sent:
+                self.counters.add(vid, generated=1, uploaded=1, bytes_sent=share)
+            return
+        data, size = records.tobytes(), EXPERIENCE_RECORD.itemsize
+        for j, vid in enumerate(sent):
+            self.session.put(keys.experience(self.x, vid), data[j * size:(j + 1) * size], congestion_control=block)
+            self.counters.add(vid, generated=1, uploaded=1, bytes_sent=size)
 
     def publish_metrics(self, episode: int, world: World) -> None:
         m = world.metrics()[0]

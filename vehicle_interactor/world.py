@@ -25,7 +25,7 @@ NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never co
 
 
 @dataclass
-class Experience:
+class StepExperience:
     """What each controlled vehicle saw and did in one step (flat over vehicles)."""
 
     intersection: np.ndarray  # (n,) int
@@ -85,7 +85,7 @@ class World:
         return self.step_index * self.world.dt
 
     # ------------------------------------------------------------------ one step
-    def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False) -> Experience | None:
+    def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False) -> StepExperience | None:
         if mode not in MODES:
             raise ValueError(f"unknown driving mode {mode!r}; expected one of {', '.join(MODES)}")
         if mode != "rule" and model is None:
@@ -188,7 +188,7 @@ class World:
         self.queue_count[bs, lanes] -= 1
         count_entries(self.tally, np.bincount(bs, minlength=self.batch))
 
-    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> Experience | None:
+    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> StepExperience | None:
         w, r = self.world, self.rule
         needs_state = want_experience or mode != "rule"
         view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter)  # the rule and the state both read it
@@ -202,7 +202,7 @@ class World:
                 a_model = np.zeros(active.shape)
                 a_model[active] = np.asarray(model(flat_state), dtype=float).reshape(-1)
             if want_experience:
-                experience = Experience(
+                experience = StepExperience(
                     intersection=np.nonzero(active)[0],
                     vehicle_id=fleet.vehicle_id[active],
                     state=flat_state,

@@ -152,3 +152,14 @@ def send_bad_messages(session) -> None:
         (keys.edge_model("A"), b"not a model"),
     ):
         session.put(key, payload)
+
+
+def test_batched_experience_mode_end_to_end(tmp_path):
+    """vehicle.batched = true: one experience_batch message per step; every uploaded experience is stored."""
+    summary = run_up([("A", 1200.0)], tmp_path, [*FAST, "federation.rounds=2", "vehicle.batched=true"],
+                     evaluate_seconds=0, progress=False)
+    assert summary["exit_codes"] == {"vehicle-A": 0, "trainer-A": 0, "aggregator": 0}
+    assert [r["round"] for r in summary["rounds"]] == [0, 1]
+    s = summary["intersections"]["A"]
+    assert s["uploaded"] > 0 and s["received_by_trainer"] == s["uploaded"] == s["stored"]
+    assert summary["by_kind"]["experience_batch"]["messages"] > 0 and "experience" not in summary["by_kind"]

@@ -12,7 +12,8 @@ import zenoh
 from common import keys
 from common.codec import decode, encode, weights_to_wire
 from common.config import ZenohParams
-from common.messages import EdgeModel, Experience
+from common.codec import decode_experiences
+from common.messages import EdgeModel, experience_records
 from common.policy import NumpyPolicy, initial_arrays
 from common.zenoh_session import (
     declare_publisher, embedded_router, free_tcp_port, get_latest, open_session, run_embedded_router,
@@ -25,8 +26,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 def test_pub_sub_and_get_through_embedded_router():
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     client = ZenohParams(connect=(endpoint,))
-    exp = Experience(intersection="x1", vehicle_id="v1", state=np.arange(24.0), rule_action=0.5, model_version=1,
-                     sim_time=0.1, loss=None)
+    exp = experience_records(np.arange(24.0), [0.5], None, sim_time=0.1, model_version=1)
     model = EdgeModel(intersection="x1", version=1, weights=weights_to_wire(initial_arrays(0)))
     received: queue.Queue = queue.Queue()
 
@@ -41,19 +41,19 @@ def test_pub_sub_and_get_through_embedded_router():
         pub_exp = declare_publisher(vi, keys.experience("x1", "v1"), reliable=False)
         pub_model = declare_publisher(et, keys.edge_model("x1"), reliable=True)
         assert wait_matching(pub_exp, 5) and wait_matching(pub_model, 5)
-        pub_exp.put(encode(exp))
+        pub_exp.put(exp.tobytes())
         pub_model.put(encode(model))
 
         got = dict(received.get(timeout=5) for _ in range(2))
         assert set(got) == {keys.experience("x1", "v1"), keys.edge_model("x1")}
-        assert decode(got[keys.experience("x1", "v1")], Experience) == exp
+        assert decode_experiences(got[keys.experience("x1", "v1")]).tobytes() == exp.tobytes()
         assert decode(got[keys.edge_model("x1")], EdgeModel) == model
 
         payload = get_latest(vi, keys.edge_model("x1"), timeout_s=5)
         assert payload is not None
         fetched = decode(payload, EdgeModel)
         assert fetched == model
-        assert NumpyPolicy(fetched.weights)(exp.state_array()).shape == (1,)
+        assert NumpyPolicy(fetched.weights)(exp["values"][:, :24]).shape == (1,)
         assert get_latest(vi, keys.cloud_model(), timeout_s=0.3) is None  # nobody serves it
         del sub_exp, sub_model, queryable
     assert et.is_closed() and vi.is_closed()

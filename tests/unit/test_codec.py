@@ -13,11 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.codec import CodecError, RejectCounter, decode, encode, weights_to_wire, wire_to_arrays
+from common.codec import CodecError, RejectCounter, decode, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.messages import (
-    Clock,
-    MESSAGE_TYPES, EdgeMetrics, EdgeModel, Experience, ExperienceBatch, GlobalModel, LocalUpdate,
-    RoundStart, Threshold, WireWeights,
+    EXPERIENCE_RECORD, MESSAGE_TYPES, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, GlobalModel, LocalUpdate,
+    RoundStart, Threshold, WireWeights, experience_records,
 )
 
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -36,10 +35,10 @@ def small_weights() -> WireWeights:
     return weights_to_wire({"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(2, np.float32)})
 
 
-def experience(**over) -> Experience:
-    fields = dict(intersection="x1", vehicle_id="v7", state=np.linspace(-3, 150, 24), rule_action=-1.5,
-                  model_version=3, sim_time=12.3, loss=0.25)
-    return Experience(**(fields | over))
+def clock(**over) -> Clock:
+    """The msgpack message the generic codec tests edit (str, float and int fields)."""
+    fields = dict(run_id=RUN, intersection="x1", sim_time=12.5, generated=300, uploaded=280)
+    return Clock(**(fields | over))
 
 
 RUN = "0123456789abcdef"
@@ -49,9 +48,8 @@ def samples() -> list:
     """One valid message of every kind."""
     w = small_weights()
     return [
-        experience(),
-        ExperienceBatch(intersection="x1", vehicle_ids=["a", "b"], states=np.zeros((2, 24)), rule_actions=[1, 2],
-                        model_versions=[0, 1], sim_times=[0.1, 0.2], losses=[None, 0.5]),
+        ExperienceBatch(intersection="x1", vehicle_ids=["a", "b"],
+                        records=experience_records(np.zeros((2, 24)), [1, 2], [np.nan, 0.5], 0.2, 1).tobytes()),
         EdgeModel(intersection="x1", version=4, weights=w),
         Threshold(intersection="x1", threshold=None, model_version=0, discard_factor=0.3),
         EdgeMetrics(intersection="x1", episode=2, sim_time=120.0, vehicles=40, collided=0, collision_ratio=0.0,
@@ -83,13 +81,14 @@ def test_round_trip_every_kind(msg):
 
 
 @settings(max_examples=50, deadline=None)
-@given(state=states, action=finite, version=st.integers(0, 2**40), t=nonneg, loss=st.none() | nonneg, vid=ids)
-def test_experience_round_trip(state, action, version, t, loss, vid):
-    msg = Experience(intersection="x", vehicle_id=vid, state=state, rule_action=action, model_version=version,
-                     sim_time=t, loss=loss)
-    back = decode(encode(msg), Experience)
-    assert back == msg
-    np.testing.assert_array_equal(back.state_array(), np.asarray(state, np.float32))
+@given(state=states, action=f32, version=st.integers(0, 2**32 - 1), t=nonneg, loss=st.none() | f32)
+def test_experience_record_round_trip(state, action, version, t, loss):
+    records = experience_records(state, [action], None if loss is None else [loss], t, version)
+    back = decode_experiences(records.tobytes())
+    assert len(back) == 1 and back["model_version"][0] == version and back["sim_time"][0] == t
+    np.testing.assert_array_equal(back["values"][0, :24], np.asarray(state, np.float32))
+    assert back["values"][0, 24] == np.float32(action)
+    assert np.isnan(back["values"][0, 25]) if loss is None else back["values"][0, 25] == np.float32(loss)
 
 
 @settings(max_examples=50, deadline=None)
@@ -104,16 +103,31 @@ def test_weights_round_trip_exact(arrays):
         np.testing.assert_array_equal(back[name], array)
 
 
-def test_experience_state_travels_as_float32_bytes():
-    assert raw(experience())["state"] == np.linspace(-3, 150, 24).astype("<f4").tobytes()
+def test_experience_record_is_lean():
+    content = 26 * 4  # 24 state values, the rule's action and the loss as float32
+    assert EXPERIENCE_RECORD.itemsize == 118 and EXPERIENCE_RECORD.itemsize <= 1.3 * content
 
 
-def test_experience_batch_arrays():
-    batch = samples()[1]
-    assert batch.states_array().shape == (2, 24)
-    with pytest.raises(ValueError, match="must all have 2 entries"):
-        ExperienceBatch(intersection="x1", vehicle_ids=["a", "b"], states=np.zeros((1, 24)), rule_actions=[1, 2],
-                        model_versions=[0, 1], sim_times=[0.1, 0.2], losses=[None, 0.5])
+def test_experience_forms_are_versioned_and_refused_clearly():
+    good = experience_records(np.zeros(24), [0.5], None, 1.0, 0).tobytes()
+    old = pack({"schema_version": 1, "kind": "experience", "state": b"\0" * 96})  # what schema-1 vehicles sent
+    with pytest.raises(CodecError, match="msgpack map: the sender speaks experience schema 1") as err:
+        decode_experiences(old)
+    assert err.value.reason == "wire_form"
+    with pytest.raises(CodecError, match="not a whole number of 118-byte records"):
+        decode_experiences(good[:-1])
+    with pytest.raises(CodecError, match="marker/version") as err:
+        decode_experiences(good[:1] + b"\x02" + good[2:])
+    assert err.value.reason == "wire_version"
+    with pytest.raises(CodecError, match="not valid msgpack"):
+        decode(good, Clock)  # and a msgpack receiver refuses the binary form
+    assert len(decode_experiences(good * 3)) == 3
+
+
+def test_experience_batch_lengths():
+    assert len(decode_experiences(samples()[0].records)) == 2
+    with pytest.raises(ValueError, match="records hold 118 bytes, 2 vehicles need 236"):
+        ExperienceBatch(intersection="x1", vehicle_ids=["a", "b"], records=b"\0" * 118)
 
 
 def edited(msg, path: tuple, value) -> bytes:
@@ -128,39 +142,39 @@ def edited(msg, path: tuple, value) -> bytes:
 
 @pytest.mark.parametrize("version", [1, 3, 0, True, 2.0, "2", None])
 def test_rejects_wrong_schema_version(version):
-    message = rf"experience: unsupported schema_version {re.escape(repr(version))} \(expected 2\)"
+    message = rf"clock: unsupported schema_version {re.escape(repr(version))} \(expected 2\)"
     with pytest.raises(CodecError, match=message):
-        decode(edited(experience(), ("schema_version",), version), Experience)
+        decode(edited(clock(), ("schema_version",), version), Clock)
 
 
 def test_rejects_unknown_and_unexpected_kind():
     with pytest.raises(CodecError, match="unknown message kind 'nope'"):
-        decode(edited(experience(), ("kind",), "nope"), Experience)
+        decode(edited(clock(), ("kind",), "nope"), Clock)
     with pytest.raises(CodecError, match="unknown message kind None"):
-        decode(pack({"schema_version": 1}), Experience)
-    with pytest.raises(CodecError, match=r"unexpected message kind 'experience' \(expected edge_model\)"):
-        decode(encode(experience()), EdgeModel)
+        decode(pack({"schema_version": 1}), Clock)
+    with pytest.raises(CodecError, match=r"unexpected message kind 'clock' \(expected edge_model\)"):
+        decode(encode(clock()), EdgeModel)
 
 
 def test_rejects_garbage_and_non_maps():
     with pytest.raises(CodecError, match="not valid msgpack"):
-        decode(b"\xc1\xff\x00garbage", Experience)
+        decode(b"\xc1\xff\x00garbage", Clock)
     with pytest.raises(CodecError, match="not valid msgpack"):
-        decode(encode(experience()) + b"\x00", Experience)  # trailing bytes
+        decode(encode(clock()) + b"\x00", Clock)  # trailing bytes
     with pytest.raises(CodecError, match=r"not a msgpack map \(got tuple\)"):
-        decode(pack([1, 2, 3]), Experience)
+        decode(pack([1, 2, 3]), Clock)
     with pytest.raises(CodecError, match="payload must be bytes"):
-        decode("text", Experience)
+        decode("text", Clock)
 
 
 def test_rejects_oversized_payload():
-    payload = encode(samples()[2])
+    payload = encode(samples()[1])
     with pytest.raises(CodecError, match=rf"payload of {len(payload)} bytes exceeds the limit of 100 bytes"):
         decode(payload, EdgeModel, max_bytes=100)
 
 
 def model_edit(path: tuple, value) -> bytes:
-    return edited(samples()[2], ("weights",) + path, value)
+    return edited(samples()[1], ("weights",) + path, value)
 
 
 def test_rejects_bad_checksum():
@@ -189,33 +203,19 @@ def test_rejects_non_finite_weights(bad):
         weights_to_wire({"w": np.array([bad])})
 
 
-@pytest.mark.parametrize("bad", [math.nan, math.inf])
-def test_rejects_non_finite_state_on_the_wire(bad):
-    state = np.zeros(24, "<f4")
-    state[5] = bad
-    with pytest.raises(CodecError, match="invalid experience: state: Value error, state contains NaN or inf"):
-        decode(edited(experience(), ("state",), state.tobytes()), Experience)
-
-
-@pytest.mark.parametrize("bad", [math.nan, -math.inf, 1e39])  # 1e39 overflows float32
-def test_rejects_non_finite_state_at_construction(bad):
-    with pytest.raises(ValueError, match="state contains NaN or inf"):
-        experience(state=[0.0] * 23 + [bad])
-
-
 def test_rejects_non_finite_floats_and_bad_fields():
-    with pytest.raises(CodecError, match="invalid experience: rule_action: Input should be a finite number"):
-        decode(edited(experience(), ("rule_action",), math.nan), Experience)
-    with pytest.raises(CodecError, match="state must have 24 values"):
-        decode(edited(experience(), ("state",), b"\0" * 92), Experience)
-    with pytest.raises(CodecError, match="vehicle_id: Value error, vehicle id must be a non-empty string"):
-        decode(edited(experience(), ("vehicle_id",), "a/b"), Experience)
-    with pytest.raises(CodecError, match="model_version: Input should be a valid integer"):
-        decode(edited(experience(), ("model_version",), "3"), Experience)  # strict: no string coercion
+    with pytest.raises(CodecError, match="invalid clock: sim_time: Input should be a finite number"):
+        decode(edited(clock(), ("sim_time",), math.nan), Clock)
+    with pytest.raises(CodecError, match="intersection: Value error, intersection id must be a non-empty string"):
+        decode(edited(clock(), ("intersection",), "a/b"), Clock)
+    with pytest.raises(CodecError, match="generated: Input should be a valid integer"):
+        decode(edited(clock(), ("generated",), "3"), Clock)  # strict: no string coercion
+    with pytest.raises(CodecError, match="run_id: String should match pattern"):
+        decode(edited(clock(), ("run_id",), "XYZ"), Clock)
     with pytest.raises(CodecError, match="Extra inputs are not permitted"):
-        decode(edited(experience(), ("extra",), 1), Experience)
+        decode(edited(clock(), ("extra",), 1), Clock)
     with pytest.raises(CodecError, match=r"invalid local_update: density: Input should be greater than 0"):
-        decode(edited(samples()[6], ("density",), 0.0), LocalUpdate)
+        decode(edited(samples()[5], ("density",), 0.0), LocalUpdate)
 
 
 def test_wire_to_arrays_checks_names_and_shapes():
@@ -233,15 +233,15 @@ def test_encode_refuses_non_messages():
 
 def test_reject_counter_counts_and_logs_once(caplog):
     counter = RejectCounter()
-    good = encode(experience())
+    good = encode(clock())
     with caplog.at_level(logging.WARNING, logger="common.codec"):
-        assert counter.decode(good, Experience, "experience") == experience()
-        assert counter.decode(b"junk", Experience, "experience") is None
-        assert counter.decode(encode(samples()[2]), Experience, "experience") is None
+        assert counter.decode(good, Clock, "experience") == clock()
+        assert counter.decode(b"junk", Clock, "experience") is None
+        assert counter.decode(encode(samples()[1]), Clock, "experience") is None
     assert counter.snapshot() == {"experience:not_msgpack": 1, "experience:wrong_kind": 1}
     assert counter.total() == 2
     assert len(caplog.records) == 2 and "refused experience message: not_msgpack (payload is not valid msgpack" in caplog.text
     with caplog.at_level(logging.WARNING, logger="common.codec"):
-        counter.decode(b"more junk", Experience, "experience")  # same reason again: counted, not logged
+        counter.decode(b"more junk", Clock, "experience")  # same reason again: counted, not logged
         counter.refuse("experience", "state_out_of_range")
     assert counter.snapshot()["experience:not_msgpack"] == 2 and len(caplog.records) == 3

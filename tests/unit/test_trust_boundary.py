@@ -20,7 +20,7 @@ from cloud_aggregator.daemon import CloudAggregator
 from common import keys
 from common.codec import encode, weights_to_wire
 from common.config import load_config
-from common.messages import Clock, EdgeModel, Experience, LocalUpdate, RoundStart, Threshold
+from common.messages import Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
 from common.policy import expected_shapes
 from common.runtime import StopFlag
 from common.validation import Bounds, experience_row_problems
@@ -97,11 +97,12 @@ def fresh_trainer(tmp_path):
         t.store.close()
 
 
-def experience_map(state, action, sim_time, loss, version):
-    good = raw(Experience(intersection="A", vehicle_id="v1", state=np.zeros(24), rule_action=0.0, model_version=0,
-                          sim_time=1.0))
-    return good | {"state": np.asarray(state, dtype=np.float32).tobytes(), "rule_action": action, "sim_time": sim_time,
-                   "loss": loss, "model_version": version}
+def record_bytes(state, action, sim_time, loss, version) -> bytes:
+    """One binary experience record carrying whatever values (float32 casts: 1e39 becomes inf)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        rec = experience_records(np.asarray(state, dtype=np.float64), [action], [np.nan if loss is None else loss],
+                                 sim_time, version % 2**32)
+    return rec.tobytes()
 
 
 @SUITE
@@ -110,16 +111,14 @@ def experience_map(state, action, sim_time, loss, version):
        edits=st.lists(PAYLOAD_EDIT, max_size=6))
 def test_trainer_experience_extremes_never_reach_the_store(tmp_path, values, edits):
     with fresh_trainer(tmp_path) as trainer:
-        with np.errstate(over="ignore"):
-            payloads = [msgpack.packb(experience_map(*v), use_bin_type=True) for v in values]
-        live = encode(Experience(intersection="A", vehicle_id="v1", state=np.zeros(24), rule_action=0.5, model_version=0, sim_time=1.0))
-        payloads += [mutate(live, *e) for e in edits] + [b"", b"\xc1", msgpack.packb([1, 2])]
-        before, refused = len(trainer.store), trainer.rejects.total()
+        payloads = [record_bytes(*v) for v in values]
+        live = record_bytes(np.zeros(24), 0.5, 1.0, None, 0)
+        payloads += [mutate(live, *e) for e in edits] + [b"", b"\xc1", msgpack.packb([1, 2]), live * 2]
         feed(trainer.on_experience, keys.experience("A", "v1"), payloads)
-        accepted = len(trainer.inbox)
+        feed(trainer.on_experience, keys.experience("B", "v1"), [live])  # another intersection's key
         trainer.drain_inbox()
-        assert accepted + trainer.rejects.total() - refused == len(payloads)
-        assert len(trainer.store) == before + accepted
+        assert trainer.received + trainer.rejects.total() == len(payloads) + 1
+        assert len(trainer.store) == trainer.received
         b = Bounds.from_config(trainer.cfg)
         n = len(trainer.store)
         problems = experience_row_problems(b, trainer.store.states, trainer.store.actions, np.ones(n), np.full(n, np.nan))
