@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 import typer
 
 from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, event, fail, setup_logging
-from deploy.launcher import DEFAULT_INTERSECTIONS
+from deploy.launcher import DEFAULT_INTERSECTIONS, DEFAULT_MAX_RESTARTS
 
 log = logging.getLogger("ducf.deploy")
 # the launcher's default fleet, spelled as the --intersections option takes it
@@ -43,6 +43,9 @@ def up(
     resume: Annotated[bool, typer.Option(help="keep the stores and checkpoints already in --out")] = False,
     port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (default: a free one)")] = None,
     evaluate_seconds: Annotated[float, typer.Option(help="simulated seconds per density to evaluate the final model (0: skip)")] = 120.0,
+    max_restarts: Annotated[int, typer.Option(
+        min=0, help="restarts per tier after it dies, with backoff 0.5, 1, 2 … 8 s (0: the first death stops the run)")
+    ] = DEFAULT_MAX_RESTARTS,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_json: LogJsonOpt = False,
@@ -58,21 +61,26 @@ def up(
 
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the run like Ctrl-C: tiers first
     try:
-        summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True)
+        summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True,
+                         max_restarts=max_restarts)
     except KeyboardInterrupt:
         typer.echo("ducf up: interrupted; every tier was stopped", err=True)
         raise typer.Exit(130) from None
     print_summary(summary, out)
-    if summary["exit_codes"].get("aggregator"):
-        raise typer.Exit(summary["exit_codes"]["aggregator"])
+    code = summary["exit_codes"].get("aggregator")
+    if code or summary.get("gave_up"):  # a signal (negative) or a tier that gave up: still a failure
+        raise typer.Exit(code if code and code > 0 else 1)
 
 
 def print_summary(summary: dict, out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from deploy.launcher import describe_exit
+
     console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 150)
-    t = Table(title=f"ducf up: {len(summary['rounds'])} rounds, {summary['strategy']}, p={summary['discard_factor']}, {summary['wall_s']} s")
+    rounds = summary.get("rounds_completed", len(summary["rounds"]))
+    t = Table(title=f"ducf up: {rounds} rounds, {summary['strategy']}, p={summary['discard_factor']}, {summary['wall_s']} s")
     for col in ("intersection", "density", "generated", "uploaded", "saving", "stored", "loss first→last", "collided", "v_mean", "disc/step"):
         t.add_column(col, justify="right")
     for x, s in summary["intersections"].items():
@@ -82,6 +90,21 @@ def print_summary(summary: dict, out: Path) -> None:
                   f"{losses[0][1]:.4f}→{losses[-1][1]:.4f}" if losses else "-", str(sum(r["collided"] for r in s["driving"])),
                   f"{last.get('mean_velocity', 0):.2f}", f"{last.get('discomfort_per_step', 0):.2f}")
     console.print(t)
+    tiers = Table(title="tiers" + (f" (gave up: {summary['gave_up']})" if summary.get("gave_up") else ""))
+    for col in ("tier", "restarts", "exits before", "final", "stats lost"):
+        tiers.add_column(col, justify="right")
+    for name, r in summary.get("tiers", {}).items():
+        tiers.add_row(name, str(r["restarts"]), ", ".join(describe_exit(c) for c in r["exits"]) or "-", describe_exit(r["final"]),
+                      str(r["stats_missing"]))
+    console.print(tiers)
+    refused = [(source, label, n) for source, counts in summary.get("refusals", {}).items() for label, n in counts.items() if n]
+    if refused:
+        refusals = Table(title="refusals (messages dropped as invalid or out of bounds)")
+        for col in ("tier", "kind:reason", "count"):
+            refusals.add_column(col, justify="right")
+        for row in refused:
+            refusals.add_row(row[0], row[1], str(row[2]))
+        console.print(refusals)
     links = Table(title="traffic per link (seen by the router)")
     for col in ("link", "messages", "bytes"):
         links.add_column(col, justify="right")

@@ -4,6 +4,11 @@ Every tier is its own OS process (a fresh interpreter, so no session is ever for
 router session also watches all traffic (`ducf/**`) and counts messages and bytes per link, which is
 how the communication figures of a run are measured on real messages. Queries (the start-up model and
 round fetches) are answered point to point and are not seen by the watcher.
+
+Tiers are supervised like docker compose's `restart: on-failure`: one that dies (a signal, a non-zero
+exit) is started again with the same argv after an exponential backoff, up to `max_restarts` times;
+one that exits 0 on its own is done. The run ends when the aggregator exits 0 (its last round is done)
+or when a tier has used up its restarts (`tier_gave_up`).
 """
 
 from __future__ import annotations
@@ -16,19 +21,22 @@ import subprocess
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter
+from common.codec import RejectCounter, check_shapes
 from common.messages import EdgeMetrics, GlobalModel, LocalUpdate, RoundStart
 from common.runtime import event
 
 log = logging.getLogger("ducf.up")
 DEFAULT_INTERSECTIONS = (("A", 300.0), ("B", 900.0), ("C", 1500.0), ("D", 2100.0))
+DEFAULT_MAX_RESTARTS = 5  # per tier; 0: the first death stops the run
+BACKOFF_BASE_S, BACKOFF_CAP_S = 0.5, 8.0  # restart delays 0.5, 1, 2, 4, 8, 8 … s
+MAX_METRICS_BYTES = 4096  # an EdgeMetrics message is a few hundred bytes
 
 
 def link_of(key: str) -> str | None:
@@ -49,20 +57,74 @@ def link_of(key: str) -> str | None:
     return None
 
 
+class Recent(list):
+    """A list that keeps only its newest ``maxlen`` items: ``append`` drops the oldest; ``dropped`` counts them."""
+
+    def __init__(self, maxlen: int) -> None:
+        super().__init__()
+        self.maxlen, self.dropped = maxlen, 0
+
+    def append(self, item) -> None:
+        super().append(item)
+        if len(self) > self.maxlen:
+            del self[0]
+            self.dropped += 1
+
+
 @dataclass
 class TrafficWatcher:
-    """Counts every sample on `ducf/**` per link and per key kind; keeps metrics and model messages."""
+    """Counts every sample on `ducf/**` per link and per key kind; keeps metrics and model messages.
 
+    Whatever peers publish (a hostile client may put any number of valid-looking messages on `ducf/**`),
+    what it keeps is bounded:
+
+    * ``messages``, ``bytes``, ``by_kind``: counters keyed by link and key kind, both from fixed sets
+      (`link_of` and the key's leaf), so a handful of entries.
+    * ``global_models``: the newest model per round, one per distinct round (the aggregator republishes
+      its checkpointed model after a resume: that replaces, it does not add); ``global_model_messages``
+      counts them all. With ``rounds`` set (`run_up` sets federation.rounds) only rounds 0 … rounds−1
+      are accepted; in any case at most ``max_rounds`` distinct rounds, the lowest dropped first.
+    * ``episodes``: the newest ``max_episodes`` (round, EdgeMetrics) pairs; older ones are only counted
+      (``episodes.dropped``).
+    * ``updates``, ``round_starts`` (with ``keep_payloads`` only): the newest ``max_payloads`` each, in
+      arrival order (``.dropped`` counts the rest).
+    * every decoded payload is at most ``max_payload_bytes`` (metrics: ``MAX_METRICS_BYTES``); with
+      ``shapes`` set (`run_up` sets the policy's) models and updates of other shapes are refused; with
+      ``intersections`` set, metrics and updates of other intersections are refused, as are those whose
+      key names another intersection than the message.
+
+    Worst case, without ``shapes``: (max_rounds + 2·max_payloads) × max_payload_bytes plus
+    max_episodes × MAX_METRICS_BYTES. Everything refused is counted in ``rejects`` (`kind:reason` →
+    count), which the summary lists under ``refusals["watcher"]``.
+    """
+
+    keep_payloads: bool = False
+    rounds: int | None = None
+    intersections: frozenset[str] | None = None
+    shapes: dict | None = None
+    max_rounds: int = 64
+    max_episodes: int = 10_000
+    max_payloads: int = 512
+    max_payload_bytes: int = 1 << 20
     messages: dict = field(default_factory=lambda: defaultdict(int))
     bytes: dict = field(default_factory=lambda: defaultdict(int))
     by_kind: dict = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
-    episodes: list = field(default_factory=list)
-    global_models: list = field(default_factory=list)
-    updates: list = field(default_factory=list)
-    round_starts: list = field(default_factory=list)
-    keep_payloads: bool = False
+    global_model_messages: int = 0
     rejects: RejectCounter = field(default_factory=lambda: RejectCounter(log))
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.episodes = Recent(self.max_episodes)
+        self.updates = Recent(self.max_payloads)
+        self.round_starts = Recent(self.max_payloads)
+        self._models: dict[int, GlobalModel] = {}  # round → the newest GlobalModel of that round
+
+    def limit(self, rounds: int, intersections, shapes: dict | None = None) -> TrafficWatcher:
+        """Accept only this run's rounds, intersections and weight shapes (what is already set stays)."""
+        self.rounds = self.rounds if self.rounds is not None else rounds
+        self.intersections = self.intersections if self.intersections is not None else frozenset(intersections)
+        self.shapes = self.shapes if self.shapes is not None else shapes
+        return self
 
     def __call__(self, sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -76,28 +138,103 @@ class TrafficWatcher:
             self.by_kind[kind][0] += 1
             self.by_kind[kind][1] += len(payload)
         if kind == "metrics":
-            msg = self.rejects.decode(payload, EdgeMetrics, "metrics")
-            if msg is not None:
-                self.episodes.append((self.current_round(), msg))
+            msg = self.rejects.decode(payload, EdgeMetrics, "metrics", max_bytes=MAX_METRICS_BYTES)
+            if msg is not None and self._from(msg, "metrics", key.split("/")[2]):
+                with self.lock:
+                    self.episodes.append((self._current_round(), msg))
         elif key == keys.cloud_model():
-            msg = self.rejects.decode(payload, GlobalModel, "global_model")
+            msg = self._decode_model(payload, GlobalModel, "global_model")
             if msg is not None:
-                self.global_models.append(msg)
+                with self.lock:
+                    self.global_model_messages += 1
+                    self._models[msg.round] = msg
+                    if len(self._models) > self.max_rounds:
+                        del self._models[min(self._models)]
         elif link == "ET->CA" and self.keep_payloads:
-            msg = self.rejects.decode(payload, LocalUpdate, "local_update")
-            if msg is not None:
-                self.updates.append(msg)
+            msg = self._decode_model(payload, LocalUpdate, "local_update")
+            if msg is not None and self._from(msg, "local_update", key.split("/", 3)[3]):
+                with self.lock:
+                    self.updates.append(msg)
         elif key == keys.CLOUD_ROUND and self.keep_payloads:
-            msg = self.rejects.decode(payload, RoundStart, "round_start")
+            msg = self._decode_model(payload, RoundStart, "round_start")
             if msg is not None:
-                self.round_starts.append(msg)
+                with self.lock:
+                    self.round_starts.append(msg)
+
+    def _from(self, msg, kind: str, key_intersection: str) -> bool:
+        """Whether `msg` is one of this run's intersections and its key names the same one."""
+        if msg.intersection != key_intersection:
+            self.rejects.refuse(kind, "key_mismatch")
+        elif self.intersections is not None and msg.intersection not in self.intersections:
+            self.rejects.refuse(kind, "unknown_intersection")
+        else:
+            return True
+        return False
+
+    def _decode_model(self, payload: bytes, cls, kind: str):
+        """A GlobalModel, LocalUpdate or RoundStart of this run's rounds and shapes, or None (counted)."""
+        msg = self.rejects.decode(payload, cls, kind, max_bytes=self.max_payload_bytes)
+        if msg is None:
+            return None
+        if self.rounds is not None and msg.round >= self.rounds:
+            self.rejects.refuse(kind, "round_out_of_range")
+            return None
+        if self.shapes is not None:
+            try:
+                check_shapes({n: t.shape for n, t in msg.weights.tensors.items()}, self.shapes)
+            except ValueError:
+                self.rejects.refuse(kind, "wrong_shape")
+                return None
+        return msg
+
+    @property
+    def global_models(self) -> list[GlobalModel]:
+        """The newest global model of each distinct round, by round (so the last is the final model)."""
+        with self.lock:
+            return [self._models[r] for r in sorted(self._models)]
+
+    def rounds_seen(self) -> list[int]:
+        """The distinct rounds a global model was seen for."""
+        with self.lock:
+            return sorted(self._models)
 
     def current_round(self) -> int:
-        return self.global_models[-1].round + 1 if self.global_models else 0
+        with self.lock:
+            return self._current_round()
+
+    def _current_round(self) -> int:
+        return max(self._models) + 1 if self._models else 0
 
     def links(self) -> dict:
         with self.lock:
             return {link: {"messages": self.messages[link], "bytes": self.bytes[link]} for link in sorted(self.messages)}
+
+    def refusals(self) -> dict[str, int]:
+        """The watcher's own refusals (`kind:reason` → count), with what its bounds dropped."""
+        out = self.rejects.snapshot()
+        with self.lock:
+            for name, kept in (("episodes", self.episodes), ("updates", self.updates), ("round_starts", self.round_starts)):
+                if kept.dropped:
+                    out[f"{name}:over_bound"] = kept.dropped
+        return dict(sorted(out.items()))
+
+
+def backoff_s(restarts: int, base_s: float = BACKOFF_BASE_S, cap_s: float = BACKOFF_CAP_S) -> float:
+    """Seconds to wait before restarting a tier that has already been restarted `restarts` times:
+    base, 2·base, 4·base … capped (0.5, 1, 2, 4, 8, 8 … by default)."""
+    return min(cap_s, base_s * 2 ** min(restarts, 32))
+
+
+def describe_exit(code: int | None) -> str:
+    """0, 1 … for exit codes, the signal's name for a negative one (Popen's convention), '-' for none."""
+    if code is None:
+        return "-"
+    if code < 0:
+        try:
+            return signal.Signals(-code).name
+        except ValueError:
+            return f"signal {-code}"
+    return str(code)
 
 
 @dataclass
@@ -107,13 +244,21 @@ class Tier:
     stats: Path
     process: subprocess.Popen | None = None
     signalled: bool = False
+    restarts: int = 0
+    exits: list[int] = field(default_factory=list)  # exit codes of the incarnations before the current one
+    earlier_stats: list[dict | None] = field(default_factory=list)  # what each of them wrote (None: nothing)
+    restart_at: float | None = None  # monotonic time of a scheduled restart
+    done: bool = False  # exited 0 on its own: not restarted
 
 
 class Processes:
-    """The tier processes of one run, with their logs and stats files under `out/`."""
+    """The tier processes of one run, with their logs and stats files under `out/`.
 
-    def __init__(self, out: Path, endpoint: str, sets: list[str], config: Path | None):
-        self.out, self.endpoint, self.sets, self.config = out, endpoint, sets, config
+    `on_start(name, pid)`, when given, is called after every start and restart (tests use it to learn pids).
+    """
+
+    def __init__(self, out: Path, endpoint: str, sets: list[str], config: Path | None, on_start=None):
+        self.out, self.endpoint, self.sets, self.config, self.on_start = out, endpoint, sets, config, on_start
         (out / "logs").mkdir(parents=True, exist_ok=True)
         self.tiers: dict[str, Tier] = {}
 
@@ -129,14 +274,34 @@ class Processes:
         """Start `ducf COMMAND ARGS`; a daemon also gets the run's endpoint, config and stats file."""
         stats = self.out / "stats" / f"{name}.json"
         argv = self.argv(command, *args, stats=stats) if daemon else [sys.executable, "-m", "deploy.cli", command, *args]
+        stats.unlink(missing_ok=True)  # a file left from an earlier run would pass for this one's
         tier = Tier(name, argv, stats)
-        logfile = open(self.out / "logs" / f"{name}.log", "ab")
+        self.tiers[name] = tier
+        self._spawn(tier)
+        return tier
+
+    def restart(self, name: str) -> Tier:
+        """Start `name` again with exactly the same argv (its store and checkpoints stay where they are);
+        the stats file the ended process wrote, if any, is kept in memory and as `stats/NAME.K.json`."""
+        tier = self.tiers[name]
+        tier.exits.append(tier.process.returncode)
+        earlier = self.read_stats(name) or None
+        if tier.stats.exists():
+            tier.stats.replace(tier.stats.with_suffix(f".{len(tier.earlier_stats)}.json"))
+        tier.earlier_stats.append(earlier)
+        tier.restarts += 1
+        tier.restart_at, tier.signalled = None, False
+        self._spawn(tier)
+        return tier
+
+    def _spawn(self, tier: Tier) -> None:
+        logfile = open(self.out / "logs" / f"{tier.name}.log", "ab")  # appended across restarts
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         tier.process = subprocess.Popen(tier.argv, stdout=logfile, stderr=subprocess.STDOUT, env=env)
         logfile.close()
-        self.tiers[name] = tier
-        event(log, "tier_started", name=name, pid=tier.process.pid)
-        return tier
+        event(log, "tier_started", name=tier.name, pid=tier.process.pid)
+        if self.on_start is not None:
+            self.on_start(tier.name, tier.process.pid)
 
     def signal(self, name: str) -> None:
         """SIGTERM once: a second one could land after the daemon's handler is gone, during its exit."""
@@ -169,12 +334,69 @@ class Processes:
         return codes
 
     def read_stats(self, name: str) -> dict:
-        path = self.tiers[name].stats
-        return json.loads(path.read_text()) if path.exists() else {}
+        """The stats file of `name`'s current (or last) process; {} when it wrote none (killed) or a bad one."""
+        try:
+            return json.loads(self.tiers[name].stats.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def incarnations(self, name: str) -> list[dict | None]:
+        """What each process of `name` wrote, oldest first; None for one that wrote nothing (killed)."""
+        return [*self.tiers[name].earlier_stats, self.read_stats(name) or None]
+
+    def tier_report(self, name: str, final: int | None) -> dict:
+        """Restarts and exit codes of one tier (negative: killed by that signal), for the summary."""
+        tier = self.tiers[name]
+        stats = self.incarnations(name)
+        return {"restarts": tier.restarts, "exits": list(tier.exits), "final": final,
+                "stats_missing": sum(s is None for s in stats)}
 
 
-def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: list) -> dict:
-    """Per intersection: driving metrics per round, training loss per round, experience counters."""
+SUMMED = ("generated", "uploaded", "discarded", "bytes_sent", "received", "bytes_received", "forfeited_steps", "late_updates")
+JOINED = ("updates", "episodes", "rounds")
+
+
+def sum_counts(dicts) -> dict[str, int]:
+    """label → count, summed over several such dicts."""
+    total: Counter[str] = Counter()
+    for d in dicts:
+        total.update(d or {})
+    return dict(sorted(total.items()))
+
+
+def merge_incarnations(stats: list[dict | None]) -> dict:
+    """One tier's stats over its processes: counters summed, lists joined, refusals summed, everything else
+    from the last process that wrote stats (a killed one writes none: its counters are lost)."""
+    written = [s for s in stats if s]
+    merged = dict(written[-1]) if written else {}
+    for key in SUMMED:
+        if any(key in s for s in written):
+            merged[key] = sum(s.get(key, 0) for s in written)
+    for key in JOINED:
+        if any(key in s for s in written):
+            merged[key] = [item for s in written for item in s.get(key, [])]
+    merged["rejected"] = sum_counts(s.get("rejected") for s in written)
+    return merged
+
+
+def by_round(records: list[dict]) -> list[dict]:
+    """One record per distinct round (the last one given wins), by round."""
+    return [r for _, r in sorted({r["round"]: r for r in records}.items())]
+
+
+def completed_rounds(records: list[dict], seen: list[GlobalModel]) -> list[dict]:
+    """The aggregator's round records, one per distinct round, with a stub {round, version, seen_by} for a
+    round whose record was lost with a killed aggregator but whose global model the watcher saw."""
+    known = {r["round"] for r in records}
+    stubs = [{"round": g.round, "version": g.version, "seen_by": "watcher"} for g in seen if g.round not in known]
+    return by_round([*stubs, *records])
+
+
+def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: list, ca_rounds: list[dict] = ()) -> dict:
+    """Per intersection: driving metrics per round, training loss per round, experience counters.
+
+    The loss of a round is the trainer's last update for it, else the one the aggregator recorded
+    (`ca_rounds`; a killed trainer's own records are lost with it)."""
     per_round: dict[int, list] = defaultdict(list)
     for r, m in episodes:
         if m.intersection == x:
@@ -193,10 +415,12 @@ def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: l
             "discomfort_sum": sum(m.discomfort_sum for m in ms) / len(ms),
         })
     generated, uploaded = vi.get("generated", 0), vi.get("uploaded", 0)
+    losses = {r["round"]: r["train_loss"][x] for r in ca_rounds if x in r.get("train_loss", {})}
+    losses.update({u["round"]: u["train_loss"] for u in et.get("updates", [])})
     return {
         "density": density,
         "driving": rounds,
-        "train_loss": [(u["round"], u["train_loss"]) for u in et.get("updates", [])],
+        "train_loss": sorted(losses.items()),
         "generated": generated,
         "uploaded": uploaded,
         "discarded": vi.get("discarded", 0),
@@ -242,12 +466,19 @@ def run_up(
     progress: bool = True,
     keep_payloads: bool = False,
     watcher: TrafficWatcher | None = None,
+    max_restarts: int = DEFAULT_MAX_RESTARTS,
+    on_tier_start=None,
 ) -> dict:
-    """Run one federated training over real processes; returns (and writes) the summary."""
+    """Run one federated training over real processes; returns (and writes) the summary.
+
+    A tier that dies is restarted up to `max_restarts` times (see `supervise`); `on_tier_start(name, pid)`
+    is called after every start and restart of a tier.
+    """
     import shutil
 
     from common.config import load_config
     from common.model_file import write_model_file
+    from common.policy import expected_shapes
     from common.zenoh_session import embedded_router, free_tcp_port
 
     out = Path(out)
@@ -257,63 +488,99 @@ def run_up(
     sets = [f"store.path={out / 'experience'}", f"federation.checkpoint_dir={out / 'aggregator'}", *sets]
     cfg = load_config(config, sets)
     endpoint = f"tcp/127.0.0.1:{port or free_tcp_port()}"
-    watcher = watcher or TrafficWatcher(keep_payloads=keep_payloads)
+    watcher = (watcher or TrafficWatcher(keep_payloads=keep_payloads)).limit(
+        cfg.federation.rounds, [x for x, _ in intersections], expected_shapes(cfg.learning.hidden))
     started = time.monotonic()
     with embedded_router([endpoint]) as router:
         subscriber = router.declare_subscriber("ducf/**", watcher)
-        procs = Processes(out, endpoint, sets, config)
+        procs = Processes(out, endpoint, sets, config, on_start=on_tier_start)
         try:
             procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}")
             for x, density in intersections:
                 procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}")
                 procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}")
-            ca_code = _follow(procs, watcher, cfg.federation.rounds, progress)
+            ca_code, gave_up = supervise(procs, watcher, cfg.federation.rounds, progress, max_restarts)
         finally:  # whatever happens here (Ctrl-C included), no tier outlives the launcher
             codes = procs.stop_all()
             subscriber.undeclare()
     codes["aggregator"] = ca_code
     wall = time.monotonic() - started
-    stats = {name: procs.read_stats(name) for name in procs.tiers}
+    stats = {name: merge_incarnations(procs.incarnations(name)) for name in procs.tiers}
+    rounds = completed_rounds(by_round(stats["aggregator"].get("rounds", [])), watcher.global_models)
+    refusals = {name: s["rejected"] for name, s in stats.items()}
+    refusals["watcher"] = watcher.refusals()
     summary = {
         "endpoint": endpoint,
         "wall_s": round(wall, 2),
         "exit_codes": codes,
-        "rounds": stats["aggregator"].get("rounds", []),
+        "rounds_completed": len(rounds),
+        "rounds": rounds,
+        "tiers": {name: procs.tier_report(name, codes.get(name)) for name in procs.tiers},
+        "gave_up": gave_up,
+        "refusals": refusals,
         "strategy": cfg.federation.strategy,
         "discard_factor": cfg.learning.discard_factor,
         "links": watcher.links(),
         "by_kind": {k: {"messages": v[0], "bytes": v[1]} for k, v in sorted(watcher.by_kind.items())},
+        "global_model_messages": watcher.global_model_messages,
         "intersections": {
-            x: intersection_summary(x, d, stats.get(f"vehicle-{x}", {}), stats.get(f"trainer-{x}", {}), watcher.episodes)
+            x: intersection_summary(x, d, stats.get(f"vehicle-{x}", {}), stats.get(f"trainer-{x}", {}), watcher.episodes, rounds)
             for x, d in intersections
         },
     }
-    if watcher.global_models:
-        final = watcher.global_models[-1]
+    models = watcher.global_models
+    if models:
+        final = models[-1]
         summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
             densities = evaluate_densities or [d for _, d in intersections]
             summary["evaluation"] = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    event(log, "up_done", wall_s=summary["wall_s"], rounds=len(summary["rounds"]), summary=str(out / "summary.json"))
+    event(log, "up_done", wall_s=summary["wall_s"], rounds=len(rounds), restarts=sum(t["restarts"] for t in summary["tiers"].values()),
+          gave_up=gave_up, summary=str(out / "summary.json"))
     return summary
 
 
-def _follow(procs: Processes, watcher: TrafficWatcher, rounds: int, progress: bool) -> int:
-    """Wait for the aggregator to finish its rounds, with a progress bar; stop early if a tier dies."""
+def supervise(procs: Processes, watcher: TrafficWatcher, rounds: int, progress: bool,
+              max_restarts: int = DEFAULT_MAX_RESTARTS, poll_s: float = 0.2) -> tuple[int | None, str | None]:
+    """Follow the tiers until the aggregator exits 0 (its rounds are done), with a progress bar.
+
+    A tier that dies (a signal or a non-zero exit) is restarted with the same argv after `backoff_s`
+    (without blocking the others), at most `max_restarts` times; one that exits 0 on its own is left
+    alone (a vehicle with a finite number of episodes). Returns the aggregator's exit code and the name
+    of the tier that used up its restarts (None when none did); in that case the aggregator is stopped.
+    """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    ca = procs.tiers["aggregator"].process
     with Progress(TextColumn("rounds"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), disable=not progress, transient=False) as bar:
         task = bar.add_task("rounds", total=rounds)
-        while ca.poll() is None:
-            bar.update(task, completed=len(watcher.global_models))
-            dead = [n for n, t in procs.tiers.items() if n != "aggregator" and t.process.poll() is not None]
-            if dead:
-                event(log, "tier_died", logging.ERROR, names=dead)
-                procs.stop("aggregator")
-                break
-            time.sleep(0.2)
-        bar.update(task, completed=len(watcher.global_models))
-    return ca.wait()
+        try:
+            while True:
+                bar.update(task, completed=len(watcher.rounds_seen()))
+                now = time.monotonic()
+                for name, tier in procs.tiers.items():
+                    if tier.restart_at is not None:
+                        if now >= tier.restart_at:
+                            procs.restart(name)
+                        continue
+                    code = None if tier.done else tier.process.poll()
+                    if code is None:
+                        continue
+                    if code == 0:
+                        if name == "aggregator":
+                            return 0, None
+                        tier.done = True
+                        event(log, "tier_exited", name=name, exit=0)
+                    elif tier.restarts >= max_restarts:
+                        event(log, "tier_gave_up", logging.ERROR, name=name, exit=code, signal=describe_exit(code),
+                              restarts=tier.restarts, max_restarts=max_restarts)
+                        return procs.stop("aggregator"), name
+                    else:
+                        delay = backoff_s(tier.restarts)
+                        tier.restart_at = now + delay
+                        event(log, "tier_restarted", logging.WARNING, name=name, exit=code, restarts=tier.restarts + 1,
+                              backoff_s=delay)
+                time.sleep(poll_s)
+        finally:
+            bar.update(task, completed=len(watcher.rounds_seen()))
