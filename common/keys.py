@@ -31,9 +31,20 @@ def check_id(value: object, what: str = "id") -> str:
     return value
 
 
+def is_id(value: str) -> bool:
+    """Whether ``value`` is a valid id (:func:`check_id` without the exception, for hot paths)."""
+    return _ID_RE.fullmatch(value) is not None
+
+
 def experience(x: str, vid: str) -> str:
     """Where vehicle ``vid`` of intersection ``x`` publishes its own experience."""
     return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/vehicle/{check_id(vid, 'vehicle id')}/experience"
+
+
+def experience_prefix(x: str) -> str:
+    """``experience(x, vid) == experience_prefix(x) + vid + "/experience"``: for hot paths that build or
+    parse many experience keys of one intersection (the vid must still pass :func:`is_id`)."""
+    return f"{PREFIX}/edge/{check_id(x, 'intersection id')}/vehicle/"
 
 
 def experience_all(x: str) -> str:

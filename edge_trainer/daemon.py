@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ import zenoh
 from common import keys
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.config import DUCFConfig
-from common.messages import (EXPERIENCE_RECORD, STATE_DIM, Clock, EdgeModel, ExperienceBatch, LocalUpdate, RoundStart,
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, STATE_DIM, Clock, EdgeModel, ExperienceBatch, LocalUpdate, RoundStart,
                              Threshold)
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
@@ -42,6 +41,8 @@ from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
 log = logging.getLogger("ducf.trainer")
 STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
+_EXPERIENCE_LEAF = "/experience"
+_RECORD_SIZE = EXPERIENCE_RECORD.itemsize
 RUN_LOOKUP_EVERY_S = 1.0  # at most one query for the aggregator's run per second, whatever arrives
 
 
@@ -51,6 +52,7 @@ class EdgeTrainer:
             raise ValueError(f"density must be > 0, got {density}")
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.bounds = Bounds.from_config(cfg)
+        self._experience_prefix = keys.experience_prefix(self.x)
         self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records, self.bounds)
         self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
         meta = self.store.get_meta
@@ -62,8 +64,9 @@ class EdgeTrainer:
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log)
-        self.inbox: deque[tuple[list[str], bytes]] = deque()  # (vehicle ids, their records), form-checked
-        self.inbox_records = 0
+        # form-checked experiences waiting for drain_inbox: one vehicle id per record, records as bytes blobs
+        self.inbox_vehicles: list[str] = []
+        self.inbox_blobs: list[bytes] = []
         self.clock = 0.0
         self.clock_run: str | None = None  # run id of the vehicle interactor whose clock we follow
         self.vehicle_counts = {"generated": 0, "uploaded": 0}
@@ -80,21 +83,27 @@ class EdgeTrainer:
         self._model_payload = self._model_message()
         self._threshold_payload: bytes | None = None
         self._lock = threading.Lock()
+        self._inbox_lock = threading.Lock()
         self._run_lookup_due = True  # ask the aggregator which run it is in: at start and when it (re)appears
         self._last_lookup = -RUN_LOOKUP_EVERY_S
 
     # ------------------------------------------------------------------ wire inputs (Zenoh threads)
     def on_experience(self, sample: zenoh.Sample) -> None:
-        """One vehicle's experience record on its own key; its values are checked when the inbox is drained."""
-        payload = sample.payload.to_bytes()
-        x, vid = keys.parse_experience_key(sample.key_expr)
-        if x != self.x:
-            return self.rejects.refuse("experience", "key_mismatch", sample.key_expr)
-        try:
-            if len(decode_experiences(payload)) != 1:
-                return self.rejects.refuse("experience", "wire_form", "more than one record on a vehicle key")
-        except CodecError as exc:
-            return self.rejects.refuse("experience", exc.reason, exc)
+        """One vehicle's experience record on its own key; its values are checked when the inbox is drained.
+
+        The hot path: a key prefix test, one id check and a byte-level form check, no numpy per message.
+        """
+        payload, key = sample.payload.to_bytes(), str(sample.key_expr)
+        vid = key[len(self._experience_prefix):-len(_EXPERIENCE_LEAF)]
+        if not (key.startswith(self._experience_prefix) and key.endswith(_EXPERIENCE_LEAF) and keys.is_id(vid)):
+            return self.rejects.refuse("experience", "key_mismatch", key)
+        if not (len(payload) == _RECORD_SIZE and payload[0] == EXPERIENCE_MARKER and payload[1] == EXPERIENCE_WIRE_VERSION):
+            try:
+                decode_experiences(payload)
+                reason, detail = "wire_form", "more than one record on a vehicle key"
+            except CodecError as exc:
+                reason, detail = exc.reason, exc
+            return self.rejects.refuse("experience", reason, detail)
         self.enqueue([vid], payload)
 
     def on_experience_batch(self, sample: zenoh.Sample) -> None:
@@ -111,13 +120,14 @@ class EdgeTrainer:
         self.enqueue(list(msg.vehicle_ids), msg.records, len(payload))
 
     def enqueue(self, vehicle_ids: list[str], records: bytes, size: int | None = None) -> None:
-        with self._lock:
-            if self.inbox_records + len(vehicle_ids) > self.cfg.limits.max_inbox:
+        """Queue form-checked records for :meth:`drain_inbox`; refused past ``limits.max_inbox`` records."""
+        with self._inbox_lock:
+            if len(self.inbox_vehicles) + len(vehicle_ids) > self.cfg.limits.max_inbox:
                 full = True
             else:
                 full = False
-                self.inbox.append((vehicle_ids, records))
-                self.inbox_records += len(vehicle_ids)
+                self.inbox_vehicles.extend(vehicle_ids)
+                self.inbox_blobs.append(records)
                 self.bytes_received += len(records) if size is None else size
         if full:
             self.rejects.refuse("experience", "inbox_full")
@@ -229,12 +239,12 @@ class EdgeTrainer:
 
     def drain_inbox(self) -> None:
         """Check every queued record's values at once (vectorized), refuse the bad ones, store the rest in one transaction."""
-        with self._lock:
-            chunks, self.inbox, self.inbox_records = list(self.inbox), deque(), 0
-        if not chunks:
+        with self._inbox_lock:
+            vehicles, blobs = self.inbox_vehicles, self.inbox_blobs
+            self.inbox_vehicles, self.inbox_blobs = [], []
+        if not vehicles:
             return
-        vehicles = [v for ids, _ in chunks for v in ids]
-        records = np.frombuffer(b"".join(r for _, r in chunks), dtype=EXPERIENCE_RECORD)
+        records = np.frombuffer(b"".join(blobs), dtype=EXPERIENCE_RECORD)
         problems = experience_record_problems(self.bounds, records)
         for p in problems[problems >= 0]:
             self.rejects.refuse("experience", ROW_REASONS[p])

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sqlite3
 import threading
 from collections.abc import Sequence
@@ -181,9 +180,10 @@ class ExperienceStore:
                 raise ValueError(f"row {first} fails validation: {ROW_REASONS[problems[first]]}")
         if n == 0:
             return
-        blobs = np.ascontiguousarray(states, dtype=_F32)
-        rows = [(vehicles[i], float(sim_times[i]), blobs[i].tobytes(), float(actions[i]),
-                 None if math.isnan(losses[i]) else float(losses[i])) for i in range(n)]
+        blob = np.ascontiguousarray(states, dtype=_F32).tobytes()
+        loss_values = [None if v != v else v for v in losses.tolist()]  # NaN (no loss) is stored as NULL
+        rows = list(zip(vehicles, sim_times.tolist(), [blob[i:i + _STATE_BYTES] for i in range(0, n * _STATE_BYTES, _STATE_BYTES)],
+                        actions.tolist(), loss_values))
         with self._lock:
             with self._transaction():
                 self._db.executemany(

@@ -248,9 +248,9 @@ class VehicleInteractor:
             for vid in sent:
                 self.counters.add(vid, generated=1, uploaded=1, bytes_sent=share)
             return
-        data, size = records.tobytes(), EXPERIENCE_RECORD.itemsize
-        for j, vid in enumerate(sent):
-            self.session.put(keys.experience(self.x, vid), data[j * size:(j + 1) * size], congestion_control=block)
+        data, size, prefix = records.tobytes(), EXPERIENCE_RECORD.itemsize, keys.experience_prefix(self.x)
+        for j, vid in enumerate(sent):  # vids are ours (e{episode}v{n}): the key needs no check per message
+            self.session.put(f"{prefix}{vid}/experience", data[j * size:(j + 1) * size], congestion_control=block)
             self.counters.add(vid, generated=1, uploaded=1, bytes_sent=size)
 
     def publish_metrics(self, episode: int, world: World) -> None:
