@@ -42,6 +42,7 @@ class Bounds:
     max_local_steps: int
     max_weight_abs: float
     max_deadline_s: float
+    v_max: float
 
     @classmethod
     def from_config(cls, cfg: DUCFConfig) -> "Bounds":
@@ -55,7 +56,7 @@ class Bounds:
         reach_a = max(abs(w.a_min), abs(w.a_max))
         return cls(low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
                    lim.max_density, cfg.store.max_records, cfg.federation.local_steps, lim.max_weight_abs,
-                   lim.max_deadline_s)
+                   lim.max_deadline_s, w.v_max)
 
 
 def experience_row_problems(b: Bounds, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray,
@@ -76,7 +77,7 @@ def experience_row_problems(b: Bounds, states: np.ndarray, actions: np.ndarray, 
     return np.where(bad.any(axis=0), first, -1)
 
 
-def _weights_problem(b: Bounds, arrays: Mapping[str, np.ndarray]) -> str | None:
+def weights_problem(b: Bounds, arrays: Mapping[str, np.ndarray]) -> str | None:
     if any(np.abs(a).max(initial=0.0) > b.max_weight_abs for a in arrays.values()):
         return "weights_out_of_range"
     return None
@@ -110,7 +111,7 @@ def clock_problem(b: Bounds, msg: Clock) -> str | None:
 
 
 def edge_model_problem(b: Bounds, msg: EdgeModel, arrays: Mapping[str, np.ndarray]) -> str | None:
-    return _counts_problem(msg.version) or _weights_problem(b, arrays)
+    return _counts_problem(msg.version) or weights_problem(b, arrays)
 
 
 def round_start_problem(b: Bounds, msg: RoundStart, arrays: Mapping[str, np.ndarray], strategies: set[str]) -> str | None:
@@ -118,7 +119,7 @@ def round_start_problem(b: Bounds, msg: RoundStart, arrays: Mapping[str, np.ndar
         return "unknown_strategy"
     if msg.deadline_s > b.max_deadline_s:
         return "deadline_out_of_range"
-    return _counts_problem(msg.round, msg.global_version) or _weights_problem(b, arrays)
+    return _counts_problem(msg.round, msg.global_version) or weights_problem(b, arrays)
 
 
 def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.ndarray]) -> str | None:
@@ -130,17 +131,17 @@ def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.nd
         return "steps_out_of_range"
     if msg.train_loss > b.max_loss:
         return "loss_out_of_range"
-    return _counts_problem(msg.round) or _weights_problem(b, arrays)
+    return _counts_problem(msg.round) or weights_problem(b, arrays)
 
 
 def global_model_problem(b: Bounds, msg: GlobalModel, arrays: Mapping[str, np.ndarray]) -> str | None:
-    return _counts_problem(msg.round, msg.version) or _weights_problem(b, arrays)
+    return _counts_problem(msg.round, msg.version) or weights_problem(b, arrays)
 
 
-def edge_metrics_problem(b: Bounds, msg: EdgeMetrics, v_max: float) -> str | None:
+def edge_metrics_problem(b: Bounds, msg: EdgeMetrics) -> str | None:
     if msg.collided > msg.vehicles or msg.uploaded > msg.generated or msg.discarded > msg.generated:
         return "counts_inconsistent"
-    if msg.mean_velocity > v_max + _TOL:
+    if msg.mean_velocity > b.v_max + _TOL:
         return "velocity_out_of_range"
     if msg.sim_time > b.max_sim_time:
         return "sim_time_out_of_range"

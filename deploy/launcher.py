@@ -28,9 +28,10 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, check_shapes
+from common.codec import RejectCounter, check_shapes, wire_to_arrays
 from common.messages import EdgeMetrics, GlobalModel, LocalUpdate, RoundStart
 from common.runtime import event
+from common.validation import Bounds, edge_metrics_problem, weights_problem
 
 log = logging.getLogger("ducf.up")
 DEFAULT_INTERSECTIONS = (("A", 300.0), ("B", 900.0), ("C", 1500.0), ("D", 2100.0))
@@ -100,6 +101,8 @@ class TrafficWatcher:
 
     keep_payloads: bool = False
     rounds: int | None = None
+    bounds: Bounds | None = None  # with it, models and metrics must pass common.validation
+    run_id_file: Path | None = None  # with it, models, updates and rounds must carry the aggregator's run id
     intersections: frozenset[str] | None = None
     shapes: dict | None = None
     max_rounds: int = 64
@@ -118,13 +121,28 @@ class TrafficWatcher:
         self.updates = Recent(self.max_payloads)
         self.round_starts = Recent(self.max_payloads)
         self._models: dict[int, GlobalModel] = {}  # round → the newest GlobalModel of that round
+        self._known_run_id: str | None = None
 
-    def limit(self, rounds: int, intersections, shapes: dict | None = None) -> TrafficWatcher:
-        """Accept only this run's rounds, intersections and weight shapes (what is already set stays)."""
+    def limit(self, rounds: int, intersections, shapes: dict | None = None, bounds: Bounds | None = None,
+              run_id_file: Path | None = None) -> TrafficWatcher:
+        """Accept only this run's rounds, intersections, weight shapes, plausible values and aggregator run
+        (what is already set stays)."""
         self.rounds = self.rounds if self.rounds is not None else rounds
         self.intersections = self.intersections if self.intersections is not None else frozenset(intersections)
         self.shapes = self.shapes if self.shapes is not None else shapes
+        self.bounds = self.bounds if self.bounds is not None else bounds
+        self.run_id_file = self.run_id_file if self.run_id_file is not None else run_id_file
         return self
+
+    def _run_id(self) -> str | None:
+        """The aggregator's run id, read once from its run directory (it writes the file before any round)."""
+        if self._known_run_id is None and self.run_id_file is not None:
+            try:
+                text = self.run_id_file.read_text().strip()
+                self._known_run_id = text if len(text) == 16 else None
+            except OSError:
+                pass
+        return self._known_run_id
 
     def __call__(self, sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -139,7 +157,10 @@ class TrafficWatcher:
             self.by_kind[kind][1] += len(payload)
         if kind == "metrics":
             msg = self.rejects.decode(payload, EdgeMetrics, "metrics", max_bytes=MAX_METRICS_BYTES)
-            if msg is not None and self._from(msg, "metrics", key.split("/")[2]):
+            problem = None if msg is None or self.bounds is None else edge_metrics_problem(self.bounds, msg)
+            if problem is not None:
+                self.rejects.refuse("metrics", problem)
+            elif msg is not None and self._from(msg, "metrics", key.split("/")[2]):
                 with self.lock:
                     self.episodes.append((self._current_round(), msg))
         elif key == keys.cloud_model():
@@ -185,6 +206,12 @@ class TrafficWatcher:
             except ValueError:
                 self.rejects.refuse(kind, "wrong_shape")
                 return None
+        if self.bounds is not None and weights_problem(self.bounds, wire_to_arrays(msg.weights)):
+            self.rejects.refuse(kind, "weights_out_of_range")
+            return None
+        if self.run_id_file is not None and msg.run_id != self._run_id():
+            self.rejects.refuse(kind, "other_run")
+            return None
         return msg
 
     @property
@@ -489,7 +516,8 @@ def run_up(
     cfg = load_config(config, sets)
     endpoint = f"tcp/127.0.0.1:{port or free_tcp_port()}"
     watcher = (watcher or TrafficWatcher(keep_payloads=keep_payloads)).limit(
-        cfg.federation.rounds, [x for x, _ in intersections], expected_shapes(cfg.learning.hidden))
+        cfg.federation.rounds, [x for x, _ in intersections], expected_shapes(cfg.learning.hidden),
+        Bounds.from_config(cfg), out / "aggregator" / "run_id")
     started = time.monotonic()
     with embedded_router([endpoint]) as router:
         subscriber = router.declare_subscriber("ducf/**", watcher)

@@ -83,6 +83,6 @@ def test_message_problems():
     metrics = dict(intersection="A", episode=0, sim_time=60.0, vehicles=10, collided=0, collision_ratio=0.0,
                    mean_velocity=12.0, discomfort_sum=1.0, discomfort_per_step=1.0, waiting=0, generated=100,
                    uploaded=90, discarded=10, bytes_sent=1000)
-    assert edge_metrics_problem(B, EdgeMetrics(**metrics), CFG.world.v_max) is None
-    assert edge_metrics_problem(B, EdgeMetrics(**(metrics | {"collided": 11})), CFG.world.v_max) == "counts_inconsistent"
-    assert edge_metrics_problem(B, EdgeMetrics(**(metrics | {"mean_velocity": 50.0})), CFG.world.v_max) == "velocity_out_of_range"
+    assert edge_metrics_problem(B, EdgeMetrics(**metrics)) is None
+    assert edge_metrics_problem(B, EdgeMetrics(**(metrics | {"collided": 11}))) == "counts_inconsistent"
+    assert edge_metrics_problem(B, EdgeMetrics(**(metrics | {"mean_velocity": 50.0}))) == "velocity_out_of_range"
