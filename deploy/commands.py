@@ -159,6 +159,24 @@ def router(
         event(log, "router_stopped", signal=stop.signal)
 
 
+def _refusals(session, role: str, node: str, timeout_s: float) -> dict[str, int] | None:
+    """A live daemon's refusal counters (``kind:reason`` → count) from its stats queryable; None if it did not answer."""
+    from common import keys
+    from common.zenoh_session import get_latest
+
+    try:
+        payload = get_latest(session, keys.stats(role, node), timeout_s=timeout_s)
+    except ValueError:  # a node id that is not a valid key segment
+        return None
+    if payload is None or len(payload) > 1 << 20:
+        return None
+    try:
+        rejected = json.loads(payload).get("rejected", {})
+        return {str(k): int(v) for k, v in rejected.items()}
+    except (ValueError, AttributeError, TypeError):
+        return None
+
+
 def status(
     connect: ConnectOpt = None,
     timeout: Annotated[float, typer.Option(help="seconds to wait for the router and for replies")] = 3.0,
@@ -167,7 +185,7 @@ def status(
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """List the live DUCF nodes (liveliness) with role, intersection, model version and round."""
+    """List the live DUCF nodes (liveliness) with role, intersection, model version, round and refused messages."""
     import zenoh
 
     from common import keys
@@ -199,12 +217,16 @@ def status(
                     row["round"] = getattr(msg, "round", None)
                 except ValueError:
                     pass
+            row["refused"] = _refusals(session, role, node, min(timeout, 1.0))
             rows.append(row)
     if as_json:
         typer.echo(json.dumps(rows))
     else:
         for r in rows:
-            typer.echo(f"{r['role']:<11} {r['id']:<8} model_version={r['model_version']} round={r['round']}")
+            refused = r["refused"]
+            top = ", ".join(f"{k}={v}" for k, v in sorted(refused.items(), key=lambda kv: -kv[1])[:3]) if refused else ""
+            typer.echo(f"{r['role']:<11} {r['id']:<8} model_version={r['model_version']} round={r['round']} "
+                       f"refused={sum(refused.values()) if refused is not None else '?'}" + (f" ({top})" if top else ""))
         if not rows:
             typer.echo("no live DUCF nodes")
     missing = [e for e in expect or [] if tuple(e.split("/", 1)) not in {(r["role"], r["id"]) for r in rows}]

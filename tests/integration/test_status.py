@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -20,6 +21,18 @@ def status(endpoint: str, *expect: str) -> subprocess.CompletedProcess:
     args = [a for e in expect for a in ("--expect", e)]
     return subprocess.run([sys.executable, "-m", "deploy.cli", "status", "--connect", endpoint, "--json", "--timeout", "2", *args],
                           capture_output=True, text=True, timeout=60)
+
+
+def send_garbage(endpoint: str) -> None:
+    from common import keys
+    from common.config import ZenohParams
+    from common.zenoh_session import open_session
+
+    with open_session(ZenohParams(connect=(endpoint,))) as session:
+        time.sleep(1.0)  # a new session drops puts until it has learned the trainer's subscription
+        for payload in (b"garbage", b"\x00" * 118):
+            session.put(keys.experience("A", "intruder"), payload)
+        time.sleep(0.5)
 
 
 def children_of(pid: int) -> list[int]:
@@ -44,6 +57,15 @@ def test_status_shows_every_node_of_a_running_up(tmp_path):
         rows = {(r["role"], r["id"]): r for r in json.loads(status(endpoint).stdout)}
         assert rows[("aggregator", "cloud")]["round"] >= 0 and rows[("aggregator", "cloud")]["model_version"] >= 1
         assert rows[("trainer", "A")]["model_version"] >= 1 and rows[("trainer", "A")]["intersection"] == "A"
+        assert all(r["refused"] == {} for r in rows.values())  # every daemon answers for its counters
+        send_garbage(endpoint)
+
+        def trainer_a_refused() -> dict:
+            return {(r["role"], r["id"]): r for r in json.loads(status(endpoint).stdout)}[("trainer", "A")]["refused"]
+        wait_for(lambda: sum(trainer_a_refused().values()) >= 2, 30, "the refusals in ducf status", poll_s=1.0)
+        text = subprocess.run([sys.executable, "-m", "deploy.cli", "status", "--connect", endpoint, "--timeout", "2"],
+                              capture_output=True, text=True, timeout=60).stdout
+        assert "trainer     A" in text and "refused=" in text and "experience:wire_version=1" in text
         missing = status(endpoint, "trainer/Z")
         assert missing.returncode == 1 and "trainer/Z" in missing.stderr
         tier_pids = children_of(up.pid)
