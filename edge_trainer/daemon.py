@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,8 @@ log = logging.getLogger("ducf.trainer")
 STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
 _EXPERIENCE_LEAF = "/experience"
 _RECORD_SIZE = EXPERIENCE_RECORD.itemsize
-RUN_LOOKUP_EVERY_S = 1.0  # at most one query for the aggregator's run per second, whatever arrives
+RUN_LOOKUP_EVERY_S = 1.0
+KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in the log  # at most one query for the aggregator's run per second, whatever arrives
 
 
 class EdgeTrainer:
@@ -77,7 +79,7 @@ class EdgeTrainer:
         self.threshold: float | None = None
         self.received = 0
         self.bytes_received = 0
-        self.updates_sent: list[dict] = []
+        self.updates_sent: deque[dict] = deque(maxlen=KEEP_RECORDS)  # the newest rounds' updates (stats)
         self.forfeited_steps = 0
         self.stored_at_exit = len(self.store)
         self._model_payload = self._model_message()
@@ -373,7 +375,7 @@ class EdgeTrainer:
             "forfeited_steps": self.forfeited_steps,
             "model_version": self.version,
             "last_round": self.last_round,
-            "updates": self.updates_sent,
+            "updates": list(self.updates_sent),
             "vehicle_counts": self.vehicle_counts,
             "run_id": self.run_id,
             "rejected": self.rejects.snapshot(),

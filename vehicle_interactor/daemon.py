@@ -19,7 +19,7 @@ import logging
 import secrets
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +36,7 @@ from common.zenoh_session import get_latest
 from vehicle_interactor.world import World
 
 log = logging.getLogger("ducf.vehicle")
+KEEP_RECORDS = 1000  # episode records kept for the stats file; older ones are in the log
 CLOCK_EVERY_STEPS = 5  # publish the simulated clock twice a simulated second
 
 
@@ -91,7 +92,7 @@ class VehicleInteractor:
         self.resumed = False  # the clock has been set from the trainer's first threshold
         self.sim_clock = 0.0  # simulated seconds over all episodes: the experience clock the trainer paces on
         self.step_count = 0
-        self.episodes_done: list[dict] = []
+        self.episodes_done: deque[dict] = deque(maxlen=KEEP_RECORDS)  # the newest episodes' metrics (stats)
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ inputs from the trainer
@@ -278,7 +279,7 @@ class VehicleInteractor:
             "model_version": self.model_version,
             **self.counters.totals(),
             "per_vehicle": self.counters.per_vehicle(),
-            "episodes": self.episodes_done,
+            "episodes": list(self.episodes_done),
             "run_id": self.run_id,
             "rejected": self.rejects.snapshot(),
         }
