@@ -4,8 +4,8 @@
 
 Scenarios, each a full `ducf up` over the four default intersections:
 - ``none``: the baseline;
-- ``chaos``: `ducf chaos` (a separate process) republishes 3,000 hostile copies of live traffic —
-  valid-looking extremes and garbage — on every DUCF key it sees, from round 0 on;
+- ``chaos``: `ducf chaos` (a separate process) republishes 3,000 hostile copies of live traffic at
+  300 a second — valid-looking extremes and garbage — on every DUCF key it sees, from round 0 on;
 - ``kill-vehicle-D``, ``kill-trainer-D``, ``kill-aggregator``: that tier is SIGKILLed once, half-way
   through round 1, and the launcher's supervisor restarts it.
 For each: rounds completed, restarts, refusals counted (all tiers), experience stored, and the final
@@ -46,7 +46,7 @@ def run_scenario(out: Path, scenario: str, rounds: int, evaluate_seconds: float)
             time.sleep(0.1)
         chaos["run"] = subprocess.run(
             [sys.executable, "-m", "deploy.cli", "chaos", "--connect", f"tcp/127.0.0.1:{port}", "--count", "3000",
-             "--seconds", "120", "--rate", "100", "--seed", "1"], capture_output=True, text=True, timeout=300)
+             "--seconds", "60", "--rate", "300", "--seed", "1"], capture_output=True, text=True, timeout=300)
 
     def kill(victim: str) -> None:
         while not stop.is_set() and len(watcher.rounds_seen()) < 1:
@@ -56,8 +56,9 @@ def run_scenario(out: Path, scenario: str, rounds: int, evaluate_seconds: float)
             os.kill(pids[victim], signal.SIGKILL)
             chaos["killed"] = victim
 
+    attacker = threading.Thread(target=attack, daemon=True)
     if scenario == "chaos":
-        threading.Thread(target=attack, daemon=True).start()
+        attacker.start()
     elif scenario.startswith("kill-"):
         threading.Thread(target=kill, args=(scenario.removeprefix("kill-"),), daemon=True).start()
     try:
@@ -66,6 +67,8 @@ def run_scenario(out: Path, scenario: str, rounds: int, evaluate_seconds: float)
                          on_tier_start=lambda name, pid: pids.__setitem__(name, pid))
     finally:
         stop.set()
+    if attacker.is_alive():
+        attacker.join(120)
     final = watcher.global_models[-1]
     mixed = [r for r in summary["evaluation"] if r["mode"] == "model+rule"]
     refusals = {tier: sum(c.values()) for tier, c in summary["refusals"].items()}
