@@ -97,6 +97,9 @@ def test_a_killed_vehicle_interactor_is_restarted_and_every_round_completes(tmp_
     summary, _ = run_with_kill(tmp_path, caplog, "vehicle-A")
     assert summary["tiers"]["vehicle-A"]["stats_missing"] == 1  # the killed process wrote no stats
     assert summary["intersections"]["A"]["generated"] > 0  # the restarted one did
+    resumed = log_events(tmp_path / "logs" / "vehicle-A.log", "clock_resumed")  # pacing goes on where training is
+    assert len(resumed) == 1 and float(resumed[0]["sim_clock"]) == 0 and float(resumed[0]["trained"]) > 0
+    assert summary["refusals"]["trainer-A"] == {}  # every clock, before and after the restart, was accepted
 
 
 def test_a_killed_trainer_is_restarted_without_losing_acknowledged_experience(tmp_path, caplog):
