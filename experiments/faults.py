@@ -25,13 +25,9 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
-from common.codec import wire_to_arrays
-from common.config import load_config
 from common.zenoh_session import free_tcp_port
 from deploy.launcher import DEFAULT_INTERSECTIONS, TrafficWatcher, run_up
-from experiments.poisoning import imitation_mse
+from experiments.quality import model_quality
 
 SCENARIOS = ("none", "chaos", "kill-vehicle-D", "kill-trainer-D", "kill-aggregator")
 
@@ -70,7 +66,6 @@ def run_scenario(out: Path, scenario: str, rounds: int, evaluate_seconds: float)
     if attacker.is_alive():
         attacker.join(120)
     final = watcher.global_models[-1]
-    mixed = [r for r in summary["evaluation"] if r["mode"] == "model+rule"]
     refusals = {tier: sum(c.values()) for tier, c in summary["refusals"].items()}
     sent = chaos["run"].stdout.strip() if "run" in chaos else ""
     return {
@@ -79,10 +74,7 @@ def run_scenario(out: Path, scenario: str, rounds: int, evaluate_seconds: float)
         "exit_codes": summary["exit_codes"], "chaos_sent": sent, "refusals": refusals,
         "refusals_by_reason": summary["refusals"],
         "stored": sum(s["stored"] for s in summary["intersections"].values()),
-        "imitation_mse": imitation_mse(load_config(), wire_to_arrays(final.weights), [d for _, d in DEFAULT_INTERSECTIONS]),
-        "model_rule_collided": int(sum(r["collided"] for r in mixed)),
-        "model_rule_vehicles": int(sum(r["vehicles"] for r in mixed)),
-        "model_rule_disc": float(np.mean([r["discomfort_per_step"] for r in mixed])),
+        **model_quality(summary, final.weights, [d for _, d in DEFAULT_INTERSECTIONS]),
         "wall_s": summary["wall_s"],
     }
 

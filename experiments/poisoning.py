@@ -23,29 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from common.codec import wire_to_arrays
-from common.config import load_config
-from common.policy import NumpyPolicy
 from common.zenoh_session import free_tcp_port
 from deploy.launcher import DEFAULT_INTERSECTIONS, TrafficWatcher, run_up
-from vehicle_interactor.world import World
+from experiments.quality import model_quality
 
 log = logging.getLogger("ducf.experiments.poisoning")
 ATTACKS = {"none": None, "sign_flip": 2100.0, "scale100": 2100.0, "density_lie": 10_000.0}
 STRATEGIES = {"density": [], "median": ["federation.strategy=median"], "trimmed_mean": ["federation.strategy=trimmed_mean"],
               "density+bound": ["federation.update_norm_bound=4.0"]}
-HELD_OUT_SEED = 9_001
-
-
-def imitation_mse(cfg, weights, densities, seconds: float = 60.0) -> float:
-    """Mean (π(s) − a_rule)² over the states the rule visits at each density (a seed no training used)."""
-    policy = NumpyPolicy(weights, hidden=cfg.learning.hidden)
-    world = World(cfg, list(densities), seed=[HELD_OUT_SEED + i for i in range(len(densities))])
-    errors = []
-    for _ in range(int(seconds / cfg.world.dt)):
-        exp = world.step("rule", want_experience=True)
-        if exp is not None and exp.state.shape[0]:
-            errors.append((policy(exp.state) - exp.rule_action) ** 2)
-    return float(np.mean(np.concatenate(errors)))
 
 
 def run_variant(out: Path, attack: str, strategy: str, rounds: int, evaluate_seconds: float) -> dict:
@@ -67,20 +52,13 @@ def run_variant(out: Path, attack: str, strategy: str, rounds: int, evaluate_sec
         if "process" in attacker:
             attacker["process"].terminate()
             attacker["process"].wait(30)
-    cfg = load_config()
     final = watcher.global_models[-1]
-    mixed = [r for r in summary["evaluation"] if r["mode"] == "model+rule"]
-    rule = [r for r in summary["evaluation"] if r["mode"] == "rule"]
     gammas_z = [dict(zip(r["intersections"], r["gammas"])).get("Z") for r in summary["rounds"]]
     return {
         "attack": attack, "strategy": strategy, "rounds": len({r["round"] for r in summary["rounds"]}),
         "rounds_with_attacker": sum(g is not None for g in gammas_z),
-        "imitation_mse": imitation_mse(cfg, wire_to_arrays(final.weights), [d for _, d in DEFAULT_INTERSECTIONS]),
+        **model_quality(summary, final.weights, [d for _, d in DEFAULT_INTERSECTIONS]),
         "max_abs_weight": float(max(np.abs(a).max() for a in wire_to_arrays(final.weights).values())),
-        "model_rule_collided": int(sum(r["collided"] for r in mixed)),
-        "model_rule_vehicles": int(sum(r["vehicles"] for r in mixed)),
-        "model_rule_disc": float(np.mean([r["discomfort_per_step"] for r in mixed])),
-        "rule_disc": float(np.mean([r["discomfort_per_step"] for r in rule])),
         "clipped": sum(len(r.get("clipped", [])) for r in summary["rounds"]),
         "honest_update_norms": [r.get("update_norms", {}) for r in summary["rounds"]],
         "wall_s": summary["wall_s"],
