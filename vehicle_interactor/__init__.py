@@ -1,1 +1,2 @@
-"""Vehicle interactor tier: the intersection world, experience selection, the VI daemon."""
+"""Vehicle interactor tier: the intersection world and its pure parts (geometry, fleet, cyber lane,
+rule, physics, metrics), experience selection, the VI daemon."""

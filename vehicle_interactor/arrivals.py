@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.geometry import N_LANES
+from vehicle_interactor.geometry import N_LANES
 
 CHUNK = 256  # headways drawn per lane at a time
 

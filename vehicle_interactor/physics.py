@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import WorldParams
-from common.fleet import Fleet
-from common.geometry import FIRST_CROSS, lane_xy
+from vehicle_interactor.fleet import Fleet
+from vehicle_interactor.geometry import FIRST_CROSS, lane_xy
 
 
 def kinematics(

@@ -10,8 +10,8 @@ from typing import Annotated, Optional
 import typer
 
 from common.config import ConfigError, load_config
-from common.rule import MODES
 from common.runtime import fail
+from vehicle_interactor.rule import MODES
 
 
 def load_model(path: Path, hidden: int):

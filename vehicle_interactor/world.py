@@ -1,7 +1,8 @@
 """A batch of intersections stepped together: arrivals, entry, state, action, Eq. 1, collisions, exits.
 
 `World.step` reads top to bottom as one step of the simulation. Everything heavy is a pure function
-over (intersection, lane, slot) arrays from `common/` or `physics`; the World only keeps the state.
+over (intersection, lane, slot) arrays from this package (`cyber_lane`, `rule`, `physics`, `metrics`);
+the World only keeps the state.
 """
 
 from __future__ import annotations
@@ -12,13 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from common.cyber_lane import cyber_lane, cyber_lane_state
-from common.fleet import Fleet
-from common.geometry import N_LANES
-from common.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
-from common.rule import MODES, mix_actions, plan_slots, rule_action
 from vehicle_interactor.arrivals import ArrivalProcess
+from vehicle_interactor.cyber_lane import cyber_lane, cyber_lane_state
+from vehicle_interactor.fleet import Fleet
+from vehicle_interactor.geometry import N_LANES
+from vehicle_interactor.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
 from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
+from vehicle_interactor.rule import MODES, mix_actions, plan_slots, rule_action
 
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
 NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other

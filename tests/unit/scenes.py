@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.fleet import Fleet
+from vehicle_interactor.fleet import Fleet
 
 
 def fleet_from(vehicles: list[tuple[int, float, float]], capacity: int = 8, batch: int = 1) -> Fleet:

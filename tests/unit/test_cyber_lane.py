@@ -3,9 +3,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.config import WorldParams
-from common.cyber_lane import cyber_lane, cyber_lane_neighbors, cyber_lane_state, nearest_front_back
-from common.geometry import CYBER_LANE_SOURCES, FIRST_CROSS, SECOND_CROSS
 from tests.unit.scenes import fleet_from, random_fleet
+from vehicle_interactor.cyber_lane import cyber_lane, cyber_lane_neighbors, cyber_lane_state, nearest_front_back
+from vehicle_interactor.geometry import CYBER_LANE_SOURCES, FIRST_CROSS, SECOND_CROSS
 
 W = WorldParams()
 O = W.conflict_offset
@@ -89,7 +89,7 @@ def test_neighbors_when_fewer_candidates_than_n():
     n=st.integers(1, 6),
 )
 def test_smallest_per_row_equals_a_full_sort(rows, n):
-    from common.cyber_lane import smallest_per_row
+    from vehicle_interactor.cyber_lane import smallest_per_row
 
     width = max(len(r) for r in rows)
     values = np.array([r + [float("inf")] * (width - len(r)) for r in rows])

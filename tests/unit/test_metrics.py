@@ -1,7 +1,7 @@
 import numpy as np
 
 from common.config import WorldParams
-from common.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
+from vehicle_interactor.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
 
 W = WorldParams()
 

@@ -3,8 +3,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.config import WorldParams
-from common.geometry import CP_FIRST, CP_SECOND, FIRST_CROSS, SECOND_CROSS, lane_xy
 from tests.unit.scenes import fleet_from, random_fleet
+from vehicle_interactor.geometry import CP_FIRST, CP_SECOND, FIRST_CROSS, SECOND_CROSS, lane_xy
 from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
 
 W = WorldParams()

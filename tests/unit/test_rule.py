@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from common.config import RuleParams, WorldParams, load_config
-from common.cyber_lane import FrontBack
-from common.geometry import CP_FIRST, CP_SECOND
-from common.rule import earliest_arrival, latest_arrival, mix_actions, safety_value
+from vehicle_interactor.cyber_lane import FrontBack
+from vehicle_interactor.geometry import CP_FIRST, CP_SECOND
+from vehicle_interactor.rule import earliest_arrival, latest_arrival, mix_actions, safety_value
 from vehicle_interactor.world import World
 
 W, R = WorldParams(), RuleParams()

@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from common.geometry import N_LANES
+from vehicle_interactor.geometry import N_LANES
 
 
 @dataclass

@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import RuleParams, WorldParams
-from common.cyber_lane import CyberLane, FrontBack, cyber_lane, nearest_ahead, nearest_front_back
-from common.fleet import Fleet
-from common.geometry import FIRST_CROSS, SECOND_CROSS
+from vehicle_interactor.cyber_lane import CyberLane, FrontBack, cyber_lane, nearest_ahead, nearest_front_back
+from vehicle_interactor.fleet import Fleet
+from vehicle_interactor.geometry import FIRST_CROSS, SECOND_CROSS
 
 MODES = ("rule", "model", "model+rule")
 

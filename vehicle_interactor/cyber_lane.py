@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.fleet import Fleet
-from common.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SOURCE_CP_SIGN
+from vehicle_interactor.fleet import Fleet
+from vehicle_interactor.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SOURCE_CP_SIGN
 
 FEATURES_PER_VEHICLE = 4  # position (or gap), velocity, acceleration, last action
 
