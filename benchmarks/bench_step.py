@@ -14,6 +14,7 @@ building DUCF's World and SUMO's network are not.
     python benchmarks/bench_step.py --densities 2100 --batches 16 --repeats 5 --json out.json
     python benchmarks/bench_step.py --sumo-only             # while DUCF's world is unavailable
     python benchmarks/bench_step.py --profile               # where DUCF's time goes, 16 × 2100
+    python benchmarks/bench_step.py --engine numpy          # DUCF's numpy reference step instead
 
 Caveat for readers of the numbers: DUCF's step runs its conflict-resolving rule for every vehicle;
 SUMO runs an ``unregulated`` junction (no right-of-way work at all, see sumo_scenario.py), so the
@@ -44,19 +45,19 @@ DEFAULT_DENSITIES = "300,600,900,1200,1500,1800,2100"
 
 
 # --- DUCF side -------------------------------------------------------------------------------------
-def make_world(density: float, seed: int, batch: int):
+def make_world(density: float, seed: int, batch: int, engine: str = "compiled"):
     """A World of ``batch`` intersections at ``density`` veh/h per approach (imported lazily so that
     ``--sumo-only`` works before vehicle_interactor/world.py exists)."""
     from common.config import load_config
     from vehicle_interactor.world import World
 
     cfg = load_config()
-    return World(cfg, densities=[float(density)] * batch, seed=seed), cfg.world.dt
+    return World(cfg, densities=[float(density)] * batch, seed=seed, engine=engine), cfg.world.dt
 
 
-def run_ducf(density: float, duration_s: float, seed: int, batch: int = 1) -> dict:
+def run_ducf(density: float, duration_s: float, seed: int, batch: int = 1, engine: str = "compiled") -> dict:
     """Step DUCF's world for ``duration_s`` simulated seconds in "rule" mode; time the loop only."""
-    world, dt = make_world(density, seed, batch)
+    world, dt = make_world(density, seed, batch, engine)
     steps = int(round(duration_s / dt))
     step = world.step
     before = world.vehicle_steps
@@ -67,10 +68,10 @@ def run_ducf(density: float, duration_s: float, seed: int, batch: int = 1) -> di
     return {"vehicle_steps": int(world.vehicle_steps - before), "wall_s": wall, "steps": steps}
 
 
-def warm_up_ducf(batch: int) -> None:
+def warm_up_ducf(batch: int, engine: str = "compiled") -> None:
     """One short untimed run, so imports, allocator growth and any first-call compilation are not
     charged to the first measured repeat."""
-    run_ducf(2100.0, 2.0, seed=0, batch=batch)
+    run_ducf(2100.0, 2.0, seed=0, batch=batch, engine=engine)
 
 
 # --- measuring -------------------------------------------------------------------------------------
@@ -83,12 +84,14 @@ def median_or_none(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
 
 
-def measure(density: float, batch: int, duration: float, repeats: int, seed: int, sides: tuple[str, ...]) -> dict:
+def measure(
+    density: float, batch: int, duration: float, repeats: int, seed: int, sides: tuple[str, ...], engine: str = "compiled"
+) -> dict:
     """Alternate DUCF and SUMO ``repeats`` times (seed, seed+1, …) and keep every raw run."""
     runs: dict[str, list[dict]] = {side: [] for side in sides}
     for r in range(repeats):
         if "ducf" in sides:
-            runs["ducf"].append(run_ducf(density, duration, seed + r, batch))
+            runs["ducf"].append(run_ducf(density, duration, seed + r, batch, engine))
         if "sumo" in sides:
             runs["sumo"].append(run_sumo(density, duration, seed + r, n_junctions=batch))
     ducf = median_or_none([rate(x) for x in runs.get("ducf", [])])
@@ -136,9 +139,12 @@ def machine_info() -> dict:
 
 
 # --- profiling -------------------------------------------------------------------------------------
-def profile_ducf(duration: float, seed: int, density: float = 2100.0, batch: int = 16, top: int = 15) -> str:
+def profile_ducf(
+    duration: float, seed: int, density: float = 2100.0, batch: int = 16, top: int = 15, engine: str = "compiled"
+) -> str:
     """cProfile of the stepping loop only (World construction excluded), top functions by cumulative time."""
-    world, dt = make_world(density, seed, batch)
+    warm_up_ducf(batch, engine)
+    world, dt = make_world(density, seed, batch, engine)
     steps = int(round(duration / dt))
     profiler = cProfile.Profile()
     profiler.enable()
@@ -163,27 +169,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     side.add_argument("--sumo-only", action="store_true", help="skip DUCF")
     side.add_argument("--ducf-only", action="store_true", help="skip SUMO")
     p.add_argument("--profile", action="store_true", help="profile DUCF at 16 × 2100 veh/h and exit")
+    p.add_argument("--engine", choices=("compiled", "numpy"), default="compiled", help="DUCF's world engine (default compiled)")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.profile:
-        print(f"DUCF world.step(mode='rule'), 16 intersections × 2100 veh/h, {args.duration:g} s simulated")
-        print(profile_ducf(args.duration, args.seed))
+        print(f"DUCF world.step(mode='rule'), {args.engine} engine, 16 intersections × 2100 veh/h, {args.duration:g} s simulated")
+        print(profile_ducf(args.duration, args.seed, engine=args.engine))
         return 0
     densities = [float(x) for x in args.densities.split(",") if x.strip()]
     batches = [int(x) for x in args.batches.split(",") if x.strip()]
     sides = ("sumo",) if args.sumo_only else ("ducf",) if args.ducf_only else ("ducf", "sumo")
 
-    print(f"duration {args.duration:g} s simulated, dt 0.1 s, median of {args.repeats} repeat(s)")
+    print(f"duration {args.duration:g} s simulated, dt 0.1 s, median of {args.repeats} repeat(s), DUCF engine {args.engine}")
     print_header()
     rows = []
     for batch in batches:
         if "ducf" in sides:
-            warm_up_ducf(batch)
+            warm_up_ducf(batch, args.engine)
         for density in densities:
-            row = measure(density, batch, args.duration, args.repeats, args.seed, sides)
+            row = measure(density, batch, args.duration, args.repeats, args.seed, sides, args.engine)
             print_row(row)
             rows.append(row)
 

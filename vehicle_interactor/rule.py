@@ -49,20 +49,34 @@ def safety_value(fb: FrontBack, velocity: np.ndarray, rule: RuleParams) -> np.nd
 def paper_rule(fleet: Fleet, world: WorldParams, rule: RuleParams, view: CyberLane | None = None) -> np.ndarray:
     """Eqs. 8–12 plus the authors' same-lane override near the entry."""
     view = view if view is not None else cyber_lane(fleet, world.conflict_offset, rule.arrival_time_filter)
-    fb = nearest_front_back(view)
-    velocity, position = fleet.velocity[view.egos], fleet.position[view.egos]
+    lane = nearest_front_back(view, slice(0, fleet.capacity))
+    out = np.zeros(fleet.position.shape)
+    out[view.egos] = paper_action(
+        nearest_front_back(view), lane.d_front, lane.d_back, fleet.velocity[view.egos], fleet.position[view.egos], world, rule
+    )
+    return out
+
+
+def paper_action(
+    fb: FrontBack,
+    lane_front: np.ndarray,
+    lane_back: np.ndarray,
+    velocity: np.ndarray,
+    position: np.ndarray,
+    world: WorldParams,
+    rule: RuleParams,
+) -> np.ndarray:
+    """The paper rule's action per ego from its cyber-lane neighbours `fb` and the distances to its
+    own lane's nearest vehicles ahead and behind (the override's)."""
     action = safety_value(fb, velocity, rule) / rule.eta
     # Eq. 12 as DESIGN.md §3 reads it: made positive when the nearest vehicle is behind ego.
     action = np.where(fb.d_back < fb.d_front, np.abs(action), action)
     if rule.entry_override:
-        lane = nearest_front_back(view, slice(0, fleet.capacity))
         threshold = (world.v_max - world.v_min) ** 2 / (4 * world.a_max) + 2.2
         near_entry = position > rule.entry_zone
-        action = np.where(near_entry & (lane.d_back < threshold), world.a_max, action)
-        action = np.where(near_entry & (lane.d_front < threshold), world.a_min, action)
-    out = np.zeros(fleet.position.shape)
-    out[view.egos] = np.clip(action, world.a_min, world.a_max)
-    return out
+        action = np.where(near_entry & (lane_back < threshold), world.a_max, action)
+        action = np.where(near_entry & (lane_front < threshold), world.a_min, action)
+    return np.clip(action, world.a_min, world.a_max)
 
 
 # ----------------------------------------------------------------------------- default variant

@@ -2,7 +2,9 @@
 
 `World.step` reads top to bottom as one step of the simulation. Everything heavy is a pure function
 over (intersection, lane, slot) arrays from this package (`cyber_lane`, `rule`, `physics`, `metrics`);
-the World only keeps the state.
+the World only keeps the state. Two engines step it: ``numpy`` calls those functions (the reference,
+easy to read), ``compiled`` (the default) calls their compiled equivalents in `kernels`, which give
+the same results bit for bit in a fraction of the time (tests/unit/test_kernels.py).
 """
 
 from __future__ import annotations
@@ -13,16 +15,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
+from vehicle_interactor import kernels
 from vehicle_interactor.arrivals import ArrivalProcess
-from vehicle_interactor.cyber_lane import cyber_lane, cyber_lane_state
+from vehicle_interactor.cyber_lane import FrontBack, cyber_lane, cyber_lane_state
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import N_LANES
 from vehicle_interactor.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
 from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
-from vehicle_interactor.rule import MODES, mix_actions, plan_slots, rule_action
+from vehicle_interactor.rule import MODES, mix_actions, paper_action, plan_slots, rule_action
 
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
 NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other
+ENGINES = ("compiled", "numpy")
 
 
 @dataclass
@@ -39,7 +43,8 @@ class StepExperience:
 
 class World:
     """Intersections b = 0…B−1 at `densities[b]` veh/lane/hour; intersection b draws from seed (seed, b),
-    or from (seeds[b], 0) when `seed` is a sequence, so one batch reproduces the same runs one by one."""
+    or from (seeds[b], 0) when `seed` is a sequence, so one batch reproduces the same runs one by one.
+    `engine` picks the compiled kernels (default) or the numpy reference; both give the same runs."""
 
     def __init__(
         self,
@@ -48,7 +53,10 @@ class World:
         seed: int | Sequence[int] = 0,
         capacity: int = 16,
         record_trajectory: bool = False,
+        engine: str = "compiled",
     ):
+        if engine not in ENGINES:
+            raise ValueError(f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
         densities = np.asarray(densities, dtype=float)
         if densities.ndim != 1 or densities.size == 0:
             raise ValueError("densities must be a non-empty list")
@@ -64,7 +72,11 @@ class World:
         self.arrivals = ArrivalProcess(
             densities, [np.random.default_rng(np.random.SeedSequence(s)) for s in seeds], self.world.headway_floor
         )
+        self.engine = engine
         self.fleet = Fleet.empty(b, capacity)
+        self.exited = np.zeros(self.fleet.active.shape, dtype=bool)  # compiled engine: who left this step
+        self.params = kernels.world_params(config)
+        self.queued = 0  # arrivals waiting in all entry queues
         self.queue_time = np.zeros((b, N_LANES, 8))
         self.queue_id = np.zeros((b, N_LANES, 8), dtype=np.int64)
         self.queue_head = np.zeros((b, N_LANES), dtype=np.int64)
@@ -93,6 +105,8 @@ class World:
             raise ValueError(f"mode {mode!r} needs a model")
         now = self.time
         self._admit_arrivals(now)
+        if self.engine == "compiled":
+            return self._step_compiled(now, mode, model, want_experience)
         self._enter_vehicles(now)
         k = self.fleet.used_slots()
         experience = None
@@ -133,6 +147,7 @@ class World:
         self.queue_time[b, lane, slot] = t
         self.queue_id[b, lane, slot] = vid
         self.queue_count[b, lane] += 1
+        self.queued += 1
 
     def _grow_queue(self) -> None:
         """Double the entry-queue rings, unrolled so that every head is at 0."""
@@ -187,6 +202,7 @@ class World:
             getattr(fleet, name)[bs, lanes, slot] = value
         self.queue_head[bs, lanes] = (head + 1) % self.queue_time.shape[2]
         self.queue_count[bs, lanes] -= 1
+        self.queued -= bs.size
         count_entries(self.tally, np.bincount(bs, minlength=self.batch))
 
     def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> StepExperience | None:
@@ -234,7 +250,7 @@ class World:
         count_new_collisions(self.tally, hit & ~fleet.collided)
         fleet.collided |= hit
         if self.trajectory is not None:
-            self._record_rows(fleet, now)
+            self._record_rows(fleet, now, fleet.active)
         exiting = fleet.active & (fleet.position < w.exit_position)
         if exiting.any():
             count_exits(self.tally, exiting, now - fleet.arrival_time, fleet.jerk_sq_sum, fleet.steps, w.road_length)
@@ -243,14 +259,71 @@ class World:
             fleet.active &= ~exiting
             fleet.plan_time[exiting] = np.nan
 
+    # ------------------------------------------------------------------ the compiled engine
+    def _step_compiled(self, now: float, mode: str, model: Model | None, want_experience: bool) -> StepExperience | None:
+        """The same step as above through `kernels`: entry, then observe (state, rule), the model, advance."""
+        if self.queued:
+            self._enter_compiled(now)
+        f, needs_state, paper = self.fleet, want_experience or mode != "rule", self.rule.variant == "paper"
+        k, egos, state, a_rule, front_back = kernels.observe(
+            f.active, f.position, f.velocity, f.acceleration, f.last_action, f.plan_time,
+            now, self.params, self.config.state.n_neighbors, needs_state, paper,
+        )  # fmt: skip
+        self.step_index += 1
+        if not k:
+            return None
+        if paper:
+            a_rule = self._paper_action(egos, front_back)
+        a_model = None
+        if needs_state and model is not None:
+            a_model = np.asarray(model(state), dtype=float).reshape(-1)
+        experience = None
+        if want_experience:
+            vehicle_id = f.vehicle_id[egos[0], egos[1], egos[2]]
+            experience = StepExperience(egos[0], vehicle_id, state, a_rule, a_model, now)
+        if mode != "rule" and a_model is None:
+            a_model = np.zeros(a_rule.shape)
+        action = np.ascontiguousarray(mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon), dtype=float)
+        t, later = self.tally, self.time
+        kernels.advance(
+            f.active, f.position, f.velocity, f.acceleration, f.last_action, f.steps, f.jerk_sq_sum, f.collided,
+            f.arrival_time, f.plan_time, egos, action, k, later, self.params,
+            t.collided, t.completed, t.velocity_sum, t.jerk_sum_sum, t.jerk_per_step_sum, self.exited,
+        )  # fmt: skip
+        self.vehicle_steps += egos.shape[1]
+        if self.trajectory is not None:
+            self._record_rows(f, later, f.active | self.exited)
+            if self.exited.any():
+                self.vehicle_log += self._vehicle_rows(f, self.exited, later)
+        return experience
+
+    def _enter_compiled(self, now: float) -> None:
+        while True:
+            f, reserve = self.fleet, self.rule.variant == "default"
+            admitted = kernels.admit(
+                f.active, f.position, f.velocity, f.acceleration, f.last_action, f.vehicle_id, f.arrival_time,
+                f.entry_time, f.steps, f.jerk_sq_sum, f.collided, f.plan_time,
+                self.queue_time, self.queue_id, self.queue_head, self.queue_count, self.tally.vehicles, now, self.params, reserve,
+            )  # fmt: skip
+            if admitted >= 0:
+                self.queued -= admitted
+                return
+            self.fleet = f.grown(2 * f.capacity)  # a ready lane is full
+            self.exited = np.zeros(self.fleet.active.shape, dtype=bool)
+
+    def _paper_action(self, egos: np.ndarray, fb: np.ndarray) -> np.ndarray:
+        """The paper rule's Eqs. 8–12 in numpy (rule.paper_action) from the kernel's neighbours."""
+        f, at = self.fleet, (egos[0], egos[1], egos[2])
+        near = FrontBack(fb[:, 0], fb[:, 1], fb[:, 2], fb[:, 3], fb[:, 4])
+        return paper_action(near, fb[:, 5], fb[:, 6], f.velocity[at], f.position[at], self.world, self.rule)
+
     # ------------------------------------------------------------------ trajectory export support
-    def _record_rows(self, fleet: Fleet, now: float) -> None:
-        b, lane, _ = np.nonzero(fleet.active)
+    def _record_rows(self, fleet: Fleet, now: float, mask: np.ndarray) -> None:
+        """One trajectory row per vehicle in `mask` (the vehicles controlled in the step just taken)."""
+        b, lane, _ = np.nonzero(mask)
         x, y = vehicle_xy(fleet, self.world)
-        a = fleet.active
-        rows = np.column_stack(
-            [np.full(b.size, now), b, fleet.vehicle_id[a], lane, fleet.position[a], x[a], y[a], fleet.velocity[a], fleet.acceleration[a]]
-        )
+        fields = (fleet.vehicle_id, lane, fleet.position, x, y, fleet.velocity, fleet.acceleration)
+        rows = np.column_stack([np.full(b.size, now), b, *(f if f is lane else f[mask] for f in fields)])
         self.trajectory.append(rows)
 
     @staticmethod
