@@ -12,6 +12,7 @@ import numpy as np
 from vehicle_interactor.geometry import N_LANES
 
 CHUNK = 256  # headways drawn per lane at a time
+NONE_DUE = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))  # read-only by convention
 
 
 def effective_rate(density: float, floor: float) -> float:
@@ -34,6 +35,7 @@ class ArrivalProcess:
         for b in range(len(generators)):
             self._refill(b)
         self.next_time = self._take(np.arange(len(generators)).repeat(N_LANES), np.tile(np.arange(N_LANES), len(generators))).reshape(-1, N_LANES)
+        self.earliest = float(self.next_time.min())  # nothing is due before this
 
     def _refill(self, b: int) -> None:
         draws = self.generators[b].exponential(1.0, size=(N_LANES, CHUNK)) * self.scale[b]
@@ -49,6 +51,8 @@ class ArrivalProcess:
 
     def due(self, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pop every arrival at or before `now`: (intersection, lane, arrival time), in time order per lane."""
+        if now + 1e-9 < self.earliest:
+            return NONE_DUE
         out_b, out_l, out_t = [], [], []
         while True:
             bs, ls = np.nonzero(self.next_time <= now + 1e-9)
@@ -58,7 +62,7 @@ class ArrivalProcess:
             out_l.append(ls)
             out_t.append(self.next_time[bs, ls].copy())
             self.next_time[bs, ls] += self._take(bs, ls)
+        self.earliest = float(self.next_time.min())
         if not out_b:
-            empty = np.zeros(0, dtype=np.int64)
-            return empty, empty, np.zeros(0)
+            return NONE_DUE
         return np.concatenate(out_b), np.concatenate(out_l), np.concatenate(out_t)
