@@ -242,8 +242,18 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
             write_json(stats, daemon.stats())
         session.close()
         event(logger, "stopped", daemon=name, signal=stop.signal, exit_code=code)
-    if code:
-        raise typer.Exit(code)
+    exit_now(code)
+
+
+def exit_now(code: int) -> None:
+    """End the process with ``code`` once a daemon has stopped: its stats are written, its store closed and
+    its session closed, so nothing is left to save. Interpreter teardown is skipped on purpose: with torch's
+    and Zenoh's native threads it now and then hung after the last log line (measured in `ducf up` runs),
+    and a supervisor then had to kill a daemon that had finished cleanly."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_json, log_level, check=None) -> None:
