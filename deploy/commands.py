@@ -41,7 +41,10 @@ def up(
     rounds: Annotated[Optional[int], typer.Option(help="federated rounds (federation.rounds)")] = None,
     out: Annotated[Path, typer.Option(help="run directory: logs, stats, stores, checkpoints, summary.json")] = Path("runs/up"),
     resume: Annotated[bool, typer.Option(help="keep the stores and checkpoints already in --out")] = False,
-    port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (default: a free one)")] = None,
+    port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (edge-cloud: the cloud router's; default: a free one)")] = None,
+    topology: Annotated[str, typer.Option(
+        help="single: one router; edge-cloud: a router per intersection site, meshed with a cloud router (each link's bytes counted)")
+    ] = "single",
     evaluate_seconds: Annotated[float, typer.Option(help="simulated seconds per density to evaluate the final model (0: skip)")] = 120.0,
     max_restarts: Annotated[int, typer.Option(
         min=0, help="restarts per tier after it dies, with backoff 0.5, 1, 2 … 8 s (0: the first death stops the run)")
@@ -51,10 +54,13 @@ def up(
     log_json: LogJsonOpt = False,
     log_level: LogLevelOpt = "INFO",
 ) -> None:
-    """Start an embedded router, the aggregator and every intersection's trainer and vehicles; train; summarize."""
+    """Start embedded routers, the aggregator and every intersection's trainer and vehicles; train; summarize."""
     from deploy.launcher import run_up
+    from deploy.topology import TOPOLOGIES
 
     setup_logging(log_json, log_level)
+    if topology not in TOPOLOGIES:
+        fail(f"--topology must be one of {', '.join(TOPOLOGIES)}, got {topology!r}")
     sets = list(set_ or []) + ([f"federation.rounds={rounds}"] if rounds is not None else [])
     daemon_config(config, sets, None)  # validate before anything starts
     import signal
@@ -62,7 +68,7 @@ def up(
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the run like Ctrl-C: tiers first
     try:
         summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True,
-                         max_restarts=max_restarts)
+                         max_restarts=max_restarts, topology=topology)
     except KeyboardInterrupt:
         typer.echo("ducf up: interrupted; every tier was stopped", err=True)
         raise typer.Exit(130) from None
@@ -105,12 +111,14 @@ def print_summary(summary: dict, out: Path) -> None:
         for row in refused:
             refusals.add_row(row[0], row[1], str(row[2]))
         console.print(refusals)
-    links = Table(title="traffic per link (seen by the router)")
+    links = Table(title="traffic per link (seen by the router" + ("s" if summary.get("topology") == "edge-cloud" else "") + ")")
     for col in ("link", "messages", "bytes"):
         links.add_column(col, justify="right")
     for link, v in summary["links"].items():
         links.add_row(link, str(v["messages"]), str(v["bytes"]))
     console.print(links)
+    if summary.get("topology") == "edge-cloud":
+        print_edge_cloud(console, summary)
     if "evaluation" in summary:
         ev = Table(title="final global model, evaluated")
         for col in ("density", "mode", "vehicles", "collided", "v_mean", "disc/step", "disc_sum"):
@@ -120,6 +128,27 @@ def print_summary(summary: dict, out: Path) -> None:
                        f"{r['discomfort_per_step']:.2f}", f"{r['discomfort_sum']:.1f}")
         console.print(ev)
     console.print(f"summary: {out / 'summary.json'}")
+
+
+def print_edge_cloud(console, summary: dict) -> None:
+    """The edge-cloud tables: what each router's watcher saw per link, and each site↔cloud TCP link's bytes."""
+    from rich.table import Table
+
+    routers = Table(title="traffic per router and link (each router's watcher: a site's own keys, the cloud's ducf/cloud/**)")
+    for col in ("router", "link", "messages", "bytes"):
+        routers.add_column(col, justify="right")
+    for name, r in summary.get("routers", {}).items():
+        for link, v in r["links"].items():
+            routers.add_row(name, link, str(v["messages"]), str(v["bytes"]))
+    console.print(routers)
+    sites = Table(title="site <-> cloud links (bytes on each site router's TCP connection to the cloud router)")
+    for col in ("site", "site->cloud", "cloud->site", "VI->ET at the edge", "ET->CA at the cloud", "site->cloud / VI->ET"):
+        sites.add_column(col, justify="right")
+    for x, e in summary.get("edge_cloud", {}).items():
+        share = e["site_to_cloud_per_experience_byte"]
+        sites.add_row(x, str(e["site_to_cloud_bytes"]), str(e["cloud_to_site_bytes"]), str(e["experience_bytes_at_edge"]),
+                      str(e["update_bytes_at_cloud"]), "-" if share is None else f"{share:.2%}")
+    console.print(sites)
 
 
 def router(

@@ -15,8 +15,19 @@
 # (common/config.py ZenohParams); tests/unit/test_deploy_files.py checks that they stay so.
 # The ACL (who may put, subscribe, query, serve and declare liveliness on which keys) is generated
 # by deploy/secure_profile.py; see its docstring.
+#
+# One router: the secured profile is not (yet) edge/cloud. Every DUCF service, the sites' included,
+# connects to the cloud router `zenohd` over TLS, and the plain site routers zenohd-A … zenohd-D of
+# docker-compose.yml are put in a profile nobody enables, so they do not start (nothing depends on
+# them). Securing site routers would need a certificate and an ACL per site router and mTLS between
+# routers; see deploy/README.md.
 
 services:
+  zenohd-A: {profiles: ["plain-edge-routers"]}
+  zenohd-B: {profiles: ["plain-edge-routers"]}
+  zenohd-C: {profiles: ["plain-edge-routers"]}
+  zenohd-D: {profiles: ["plain-edge-routers"]}
+
   zenohd:
     command: ["-c", "/etc/zenoh/zenohd-secure.json5", "--adminspace-permissions", "none"]
     volumes:

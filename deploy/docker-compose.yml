@@ -1,23 +1,30 @@
-# DUCF on one Docker host: a Zenoh router, the cloud aggregator, and four intersections A–D at
-# 300 / 900 / 1500 / 2100 veh/lane/hour, each with its edge trainer and its vehicle interactor.
+# DUCF on one Docker host, shaped as the paper draws it: a cloud Zenoh router with the cloud
+# aggregator, and four intersection sites A–D at 300 / 900 / 1500 / 2100 veh/lane/hour, each with its
+# own Zenoh router, its edge trainer and its vehicle interactor. Each site router connects to the
+# cloud router (the routers mesh); Zenoh then routes a message only to where it is subscribed, so a
+# site's experience stays on its site router and only updates, rounds and models cross to the cloud.
+# (`ducf up --topology edge-cloud` runs the same shape on one machine and measures each link.)
 #
 #   docker compose -f deploy/docker-compose.yml up -d --build
 #   docker compose -f deploy/docker-compose.yml ps                 # health of every service
 #   docker compose -f deploy/docker-compose.yml logs -f aggregator # one JSON object per log line
-#   ducf status --connect tcp/127.0.0.1:7447                       # from the host (loopback only)
+#   ducf status --connect tcp/127.0.0.1:7447                       # from the host (loopback only): every site's nodes
 #
-# Secured variant (mutual TLS, access control by certificate common name):
+# Secured variant (mutual TLS, access control by certificate common name; one router, the cloud one —
+# the site routers are left off, see docker-compose.secure.yml):
 #   deploy/make_certs.sh                                           # once: CA + certs in deploy/certs/
 #   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.secure.yml up -d --build
 #
 # Configuration. Every DUCF service reads the TOML file DUCF_CONFIG=/config/ducf.toml, mounted from
-# deploy/ducf.toml (or from the file named by $DUCF_TOML), and connects to DUCF_CONNECT. What
-# differs per service (intersection, density, where its state lives) is on its command line;
+# deploy/ducf.toml (or from the file named by $DUCF_TOML), and connects to DUCF_CONNECT: its site's
+# router (tcp/zenohd-X:7447), the aggregator the cloud router (tcp/zenohd:7447). What differs per
+# service (intersection, density, where its state lives) is on its command line;
 # `--set section.key=value` there wins over the TOML file.
 # State. Each trainer's experience store (store.path) is on its own named volume, the aggregator's
 # checkpoints (federation.checkpoint_dir) on another: `docker compose down` keeps them, and a
 # restarted service resumes from them; `down -v` deletes them.
-# Start order does not matter: every daemon waits for the router and retries.
+# Start order does not matter: every daemon waits for its router and retries, and a site router
+# retries the cloud router until it is up.
 
 name: ducf
 
@@ -30,12 +37,25 @@ x-ducf: &ducf
   init: true
   # SIGTERM first: trainers write their store and the aggregator its checkpoint before they exit.
   stop_grace_period: 30s
+
+# Every router: the official image (the eclipse-zenoh Python package's version) with our config.
+# zenohd turns its admin space (@/**: sessions, links, metrics) on read-only whatever the config
+# says; no DUCF process reads it, so nobody may: every router command ends with
+# `--adminspace-permissions none`.
+x-router: &router
+  image: eclipse/zenoh:1.10.2
+  restart: unless-stopped
   environment:
-    DUCF_CONNECT: tcp/zenohd:7447
-    DUCF_CONFIG: /config/ducf.toml
-  depends_on:
-    zenohd:
-      condition: service_started
+    RUST_LOG: info
+  volumes:
+    - ./zenohd.json5:/etc/zenoh/zenohd.json5:ro
+  healthcheck:
+    # The router image has no Python: a TCP connect with busybox nc.
+    test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
+    interval: 10s
+    timeout: 5s
+    retries: 3
+    start_period: 5s
 
 # `ducf status --expect ROLE/ID` exits 0 when that node's liveliness token is present.
 x-healthcheck: &healthcheck
@@ -45,31 +65,24 @@ x-healthcheck: &healthcheck
   start_period: 60s
 
 services:
+  # ---- the cloud: its router (every site router connects here) and the aggregator
   zenohd:
-    image: eclipse/zenoh:1.10.2   # the eclipse-zenoh Python package's version
-    restart: unless-stopped
-    # zenohd turns its admin space (@/**: sessions, links, metrics) on read-only whatever the config
-    # says; no DUCF process reads it, so nobody may.
+    <<: *router
     command: ["-c", "/etc/zenoh/zenohd.json5", "--adminspace-permissions", "none"]
-    environment:
-      RUST_LOG: info
-    volumes:
-      - ./zenohd.json5:/etc/zenoh/zenohd.json5:ro
     ports:
       - "127.0.0.1:7447:7447"      # for `ducf status` and tools on the host only
-    healthcheck:
-      # The router image has no Python: a TCP connect with busybox nc.
-      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
-      interval: 10s
-      timeout: 5s
-      retries: 3
-      start_period: 5s
 
   aggregator:
     <<: *ducf
     command: ["ducf", "aggregator", "--log-json",
               "--set", "federation.checkpoint_dir=/data/checkpoints",
               "--set", "federation.expected_trainers=4", "--set", "federation.linger=true"]
+    environment:
+      DUCF_CONNECT: tcp/zenohd:7447
+      DUCF_CONFIG: /config/ducf.toml
+    depends_on:
+      zenohd:
+        condition: service_started
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - checkpoints:/data/checkpoints
@@ -77,9 +90,19 @@ services:
       <<: *healthcheck
       test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "aggregator/cloud", "--timeout", "5"]
 
-  # ---- intersection A: 300 veh/lane/hour
+  # Each site's trainer and vehicle connect to their site router (DUCF_CONNECT) but do not depend on
+  # it: the secured profile turns the site routers off and connects them to the cloud router instead.
+
+  # ---- intersection A: 300 veh/lane/hour: its router, edge trainer and vehicle interactor
+  zenohd-A:
+    <<: *router
+    command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+
   trainer-A:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-A:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
               "--set", "store.path=/data/experience"]
     volumes:
@@ -87,20 +110,30 @@ services:
       - experience-A:/data/experience
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/A", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-A:7447", "--expect", "trainer/A", "--timeout", "5"]
 
   vehicle-A:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-A:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/A", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-A:7447", "--expect", "vehicle/A", "--timeout", "5"]
 
-  # ---- intersection B: 900 veh/lane/hour
+  # ---- intersection B: 900 veh/lane/hour: its router, edge trainer and vehicle interactor
+  zenohd-B:
+    <<: *router
+    command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+
   trainer-B:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-B:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
               "--set", "store.path=/data/experience"]
     volumes:
@@ -108,20 +141,30 @@ services:
       - experience-B:/data/experience
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/B", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-B:7447", "--expect", "trainer/B", "--timeout", "5"]
 
   vehicle-B:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-B:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/B", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-B:7447", "--expect", "vehicle/B", "--timeout", "5"]
 
-  # ---- intersection C: 1500 veh/lane/hour
+  # ---- intersection C: 1500 veh/lane/hour: its router, edge trainer and vehicle interactor
+  zenohd-C:
+    <<: *router
+    command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+
   trainer-C:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-C:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
               "--set", "store.path=/data/experience"]
     volumes:
@@ -129,20 +172,30 @@ services:
       - experience-C:/data/experience
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/C", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-C:7447", "--expect", "trainer/C", "--timeout", "5"]
 
   vehicle-C:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-C:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/C", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-C:7447", "--expect", "vehicle/C", "--timeout", "5"]
 
-  # ---- intersection D: 2100 veh/lane/hour
+  # ---- intersection D: 2100 veh/lane/hour: its router, edge trainer and vehicle interactor
+  zenohd-D:
+    <<: *router
+    command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+
   trainer-D:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-D:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
               "--set", "store.path=/data/experience"]
     volumes:
@@ -150,16 +203,19 @@ services:
       - experience-D:/data/experience
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "trainer/D", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-D:7447", "--expect", "trainer/D", "--timeout", "5"]
 
   vehicle-D:
     <<: *ducf
+    environment:
+      DUCF_CONNECT: tcp/zenohd-D:7447
+      DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json"]
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "vehicle/D", "--timeout", "5"]
+      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-D:7447", "--expect", "vehicle/D", "--timeout", "5"]
 
 volumes:
   checkpoints:

@@ -1,9 +1,13 @@
-"""The local launcher behind `ducf up`: an embedded router, one aggregator, N × (trainer, vehicle).
+"""The local launcher behind `ducf up`: embedded routers, one aggregator, N × (trainer, vehicle).
 
-Every tier is its own OS process (a fresh interpreter, so no session is ever forked). The launcher's
-router session also watches all traffic (`ducf/**`) and counts messages and bytes per link, which is
-how the communication figures of a run are measured on real messages. Queries (the start-up model and
-round fetches) are answered point to point and are not seen by the watcher.
+Every tier is its own OS process (a fresh interpreter, so no session is ever forked). The routers are
+sessions of the launcher's own process (`deploy.topology`: one router, or with ``--topology edge-cloud``
+a router per intersection site meshed with a cloud router, each site↔cloud link through a byte-counting
+relay). Each router session also watches the traffic it routes (`ducf/**` on the single router; a
+site's own keys on a site router, `ducf/cloud/**` on the cloud router) and counts messages and bytes per
+link and per router, which is how the communication figures of a run are measured on real messages.
+Queries (the start-up model and round fetches) are answered point to point and are not seen by the
+watcher (they do cross the relays).
 
 Tiers are supervised like docker compose's `restart: on-failure`: one that dies (a signal, a non-zero
 exit) is started again with the same argv after an exponential backoff, up to `max_restarts` times;
@@ -32,6 +36,7 @@ from common.codec import RejectCounter, check_shapes, wire_to_arrays
 from common.messages import EdgeMetrics, GlobalModel, LocalUpdate, RoundStart
 from common.runtime import event
 from common.validation import Bounds, edge_metrics_problem, weights_problem
+from deploy.topology import CLOUD, EDGE_CLOUD, SINGLE, edge_cloud_report, open_network, plan
 
 log = logging.getLogger("ducf.up")
 DEFAULT_INTERSECTIONS = (("A", 300.0), ("B", 900.0), ("C", 1500.0), ("D", 2100.0))
@@ -40,21 +45,23 @@ BACKOFF_BASE_S, BACKOFF_CAP_S = 0.5, 8.0  # restart delays 0.5, 1, 2, 4, 8, 8 �
 MAX_METRICS_BYTES = 4096  # an EdgeMetrics message is a few hundred bytes
 
 
-def link_of(key: str) -> str | None:
-    """The tier-to-tier link a key expression travels on."""
+def classify(key: str) -> tuple[str, str, str | None] | None:
+    """(link, kind, intersection) of a key: the tier-to-tier link it travels on, its kind (an edge key's
+    leaf, a cloud key's name) and the intersection it names (None for the round and the global model);
+    None for a key on no link. The one place that maps keys to links."""
     parts = key.split("/")
     if parts[:2] == ["ducf", "edge"] and len(parts) >= 4:
         leaf = parts[-1]
         if leaf in ("experience", "clock", "experience_batch"):
-            return "VI->ET"
+            return "VI->ET", leaf, parts[2]
         if leaf in ("model", "threshold"):
-            return "ET->VI"
+            return "ET->VI", leaf, parts[2]
         if leaf == "metrics":
-            return "VI->monitor"
+            return "VI->monitor", leaf, parts[2]
     if key.startswith("ducf/cloud/update/"):
-        return "ET->CA"
+        return "ET->CA", parts[2], key.split("/", 3)[3]
     if key in (keys.CLOUD_ROUND, keys.cloud_model()):
-        return "CA->ET"
+        return "CA->ET", parts[2], None
     return None
 
 
@@ -80,7 +87,8 @@ class TrafficWatcher:
     what it keeps is bounded:
 
     * ``messages``, ``bytes``, ``by_kind``: counters keyed by link and key kind, both from fixed sets
-      (`link_of` and the key's leaf), so a handful of entries.
+      (`classify`), so a handful of entries; ``per_router`` the same per router (samples that came
+      through `on(router)`: the routers of the run) and per intersection, only the run's (``intersections``).
     * ``global_models``: the newest model per round, one per distinct round (the aggregator republishes
       its checkpointed model after a resume: that replaces, it does not add); ``global_model_messages``
       counts them all. With ``rounds`` set (`run_up` sets federation.rounds) only rounds 0 … rounds−1
@@ -112,6 +120,8 @@ class TrafficWatcher:
     messages: dict = field(default_factory=lambda: defaultdict(int))
     bytes: dict = field(default_factory=lambda: defaultdict(int))
     by_kind: dict = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
+    # router → (link, intersection or None) → [messages, bytes]: what each router's watcher saw (`on`)
+    per_router: dict = field(default_factory=lambda: defaultdict(lambda: defaultdict(lambda: [0, 0])))
     global_model_messages: int = 0
     rejects: RejectCounter = field(default_factory=lambda: RejectCounter(log))
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -144,23 +154,32 @@ class TrafficWatcher:
                 pass
         return self._known_run_id
 
-    def __call__(self, sample: zenoh.Sample) -> None:
+    def on(self, router: str):
+        """The subscriber callback for the watcher on `router`: the same as calling the watcher, and the
+        sample is also counted under that router (`router_links`)."""
+        return lambda sample: self(sample, router)
+
+    def __call__(self, sample: zenoh.Sample, router: str | None = None) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        link = link_of(key)
-        if link is None:
+        route = classify(key)
+        if route is None:
             return
-        kind = key.split("/")[-1] if key.startswith("ducf/edge/") else key.split("/")[2]
+        link, kind, x = route
         with self.lock:
             self.messages[link] += 1
             self.bytes[link] += len(payload)
             self.by_kind[kind][0] += 1
             self.by_kind[kind][1] += len(payload)
+            if router is not None:  # a key's intersection only when it is one of the run's (bounded)
+                counts = self.per_router[router][link, x if self.intersections is not None and x in self.intersections else None]
+                counts[0] += 1
+                counts[1] += len(payload)
         if kind == "metrics":
             msg = self.rejects.decode(payload, EdgeMetrics, "metrics", max_bytes=MAX_METRICS_BYTES)
             problem = None if msg is None or self.bounds is None else edge_metrics_problem(self.bounds, msg)
             if problem is not None:
                 self.rejects.refuse("metrics", problem)
-            elif msg is not None and self._from(msg, "metrics", key.split("/")[2]):
+            elif msg is not None and self._from(msg, "metrics", x):
                 with self.lock:
                     self.episodes.append((self._current_round(), msg))
         elif key == keys.cloud_model():
@@ -173,7 +192,7 @@ class TrafficWatcher:
                         del self._models[min(self._models)]
         elif link == "ET->CA" and self.keep_payloads:
             msg = self._decode_model(payload, LocalUpdate, "local_update")
-            if msg is not None and self._from(msg, "local_update", key.split("/", 3)[3]):
+            if msg is not None and self._from(msg, "local_update", x):
                 with self.lock:
                     self.updates.append(msg)
         elif key == keys.CLOUD_ROUND and self.keep_payloads:
@@ -236,6 +255,23 @@ class TrafficWatcher:
         with self.lock:
             return {link: {"messages": self.messages[link], "bytes": self.bytes[link]} for link in sorted(self.messages)}
 
+    def router_links(self) -> dict[str, dict]:
+        """router → link → {messages, bytes}: what the watcher on each router saw."""
+        with self.lock:
+            out = {}
+            for router, counts in sorted(self.per_router.items()):
+                links: dict = defaultdict(lambda: {"messages": 0, "bytes": 0})
+                for (link, _), (n, b) in counts.items():
+                    links[link]["messages"] += n
+                    links[link]["bytes"] += b
+                out[router] = dict(sorted(links.items()))
+            return out
+
+    def bytes_by_intersection(self, router: str, link: str) -> dict[str, int]:
+        """Intersection → bytes of `link` the watcher on `router` saw from keys naming it."""
+        with self.lock:
+            return {x: b for (lk, x), (_, b) in self.per_router.get(router, {}).items() if lk == link and x is not None}
+
     def refusals(self) -> dict[str, int]:
         """The watcher's own refusals (`kind:reason` → count), with what its bounds dropped."""
         out = self.rejects.snapshot()
@@ -289,18 +325,19 @@ class Processes:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         self.tiers: dict[str, Tier] = {}
 
-    def argv(self, command: str, *args: str, stats: Path) -> list[str]:
-        base = [sys.executable, "-m", "deploy.cli", command, *args, "--connect", self.endpoint, "--stats", str(stats)]
+    def argv(self, command: str, *args: str, stats: Path, endpoint: str | None = None) -> list[str]:
+        base = [sys.executable, "-m", "deploy.cli", command, *args, "--connect", endpoint or self.endpoint, "--stats", str(stats)]
         if self.config is not None:
             base += ["--config", str(self.config)]
         for s in self.sets:
             base += ["--set", s]
         return base
 
-    def start(self, name: str, command: str, *args: str, daemon: bool = True) -> Tier:
-        """Start `ducf COMMAND ARGS`; a daemon also gets the run's endpoint, config and stats file."""
+    def start(self, name: str, command: str, *args: str, daemon: bool = True, endpoint: str | None = None) -> Tier:
+        """Start `ducf COMMAND ARGS`; a daemon also gets the run's config, its stats file and the run's
+        endpoint (or `endpoint`: its own router's)."""
         stats = self.out / "stats" / f"{name}.json"
-        argv = self.argv(command, *args, stats=stats) if daemon else [sys.executable, "-m", "deploy.cli", command, *args]
+        argv = self.argv(command, *args, stats=stats, endpoint=endpoint) if daemon else [sys.executable, "-m", "deploy.cli", command, *args]
         stats.unlink(missing_ok=True)  # a file left from an earlier run would pass for this one's
         tier = Tier(name, argv, stats)
         self.tiers[name] = tier
@@ -495,48 +532,50 @@ def run_up(
     watcher: TrafficWatcher | None = None,
     max_restarts: int = DEFAULT_MAX_RESTARTS,
     on_tier_start=None,
+    topology: str = SINGLE,
 ) -> dict:
     """Run one federated training over real processes; returns (and writes) the summary.
 
     A tier that dies is restarted up to `max_restarts` times (see `supervise`); `on_tier_start(name, pid)`
-    is called after every start and restart of a tier.
+    is called after every start and restart of a tier. `topology` is ``single`` (one router, on `port`)
+    or ``edge-cloud`` (a router per intersection and a cloud router on `port`; see `deploy.topology`).
     """
     import shutil
 
     from common.config import load_config
     from common.model_file import write_model_file
     from common.policy import expected_shapes
-    from common.zenoh_session import embedded_router, free_tcp_port
 
     out = Path(out)
+    network = plan(topology, [x for x, _ in intersections], port)  # a bad topology fails before anything is removed
     if not resume:
         for sub in ("experience", "aggregator", "stats"):
             shutil.rmtree(out / sub, ignore_errors=True)
     sets = [f"store.path={out / 'experience'}", f"federation.checkpoint_dir={out / 'aggregator'}", *sets]
     cfg = load_config(config, sets)
-    endpoint = f"tcp/127.0.0.1:{port or free_tcp_port()}"
+    endpoint = network.cloud.endpoint
     watcher = (watcher or TrafficWatcher(keep_payloads=keep_payloads)).limit(
         cfg.federation.rounds, [x for x, _ in intersections], expected_shapes(cfg.learning.hidden),
         Bounds.from_config(cfg), out / "aggregator" / "run_id")
     started = time.monotonic()
-    with embedded_router([endpoint]) as router:
-        subscriber = router.declare_subscriber("ducf/**", watcher)
+    with open_network(network, watcher) as net:
         procs = Processes(out, endpoint, sets, config, on_start=on_tier_start)
         try:
             procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}")
             for x, density in intersections:
-                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}")
-                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}")
+                site = network.endpoint_of(x)
+                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}", endpoint=site)
+                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}", endpoint=site)
             ca_code, gave_up = supervise(procs, watcher, cfg.federation.rounds, progress, max_restarts)
         finally:  # whatever happens here (Ctrl-C included), no tier outlives the launcher
             codes = procs.stop_all()
-            subscriber.undeclare()
     codes["aggregator"] = ca_code
     wall = time.monotonic() - started
     stats = {name: merge_incarnations(procs.incarnations(name)) for name in procs.tiers}
     rounds = completed_rounds(by_round(stats["aggregator"].get("rounds", [])), watcher.global_models)
     refusals = {name: s["rejected"] for name, s in stats.items()}
     refusals["watcher"] = watcher.refusals()
+    router_links = watcher.router_links()
     summary = {
         "endpoint": endpoint,
         "wall_s": round(wall, 2),
@@ -548,7 +587,10 @@ def run_up(
         "refusals": refusals,
         "strategy": cfg.federation.strategy,
         "discard_factor": cfg.learning.discard_factor,
+        "topology": network.topology,
         "links": watcher.links(),
+        "routers": {r.name: {"endpoint": r.endpoint, "watch": r.watch, "links": router_links.get(r.name, {})}
+                    for r in network.routers},
         "by_kind": {k: {"messages": v[0], "bytes": v[1]} for k, v in sorted(watcher.by_kind.items())},
         "global_model_messages": watcher.global_model_messages,
         "intersections": {
@@ -556,6 +598,8 @@ def run_up(
             for x, d in intersections
         },
     }
+    if network.topology == EDGE_CLOUD:
+        summary["edge_cloud"] = edge_cloud_report(network, net, router_links, watcher.bytes_by_intersection(CLOUD, "ET->CA"))
     models = watcher.global_models
     if models:
         final = models[-1]

@@ -25,6 +25,14 @@ COMPOSE = DEPLOY / "docker-compose.yml"
 SECURE_COMPOSE = DEPLOY / "docker-compose.secure.yml"
 DENSITIES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
 DUCF_SERVICES = {"aggregator", *(f"{role}-{x}" for x in DENSITIES for role in ("trainer", "vehicle"))}
+CLOUD_ROUTER = "zenohd"  # the aggregator's router; every site router connects to it
+SITE_ROUTERS = {f"zenohd-{x}" for x in DENSITIES}
+ROUTERS = {CLOUD_ROUTER, *SITE_ROUTERS}
+
+
+def router_of(service: str) -> str:
+    """The router a DUCF service connects to: its site's (trainer-X, vehicle-X), else the cloud one."""
+    return f"zenohd-{service.split('-', 1)[1]}" if "-" in service else CLOUD_ROUTER
 
 
 def load_compose(path: Path = COMPOSE) -> dict:
@@ -80,21 +88,32 @@ def mounts(service: dict) -> dict[str, str]:
 
 def test_compose_has_every_service_with_restart_and_healthcheck():
     services = load_compose()["services"]
-    assert set(services) == DUCF_SERVICES | {"zenohd"}
+    assert set(services) == DUCF_SERVICES | ROUTERS
     for name, service in services.items():
         assert service.get("restart") == "unless-stopped", name
         test = service.get("healthcheck", {}).get("test")
         assert test and test[0] in ("CMD", "CMD-SHELL"), f"{name} has no health check"
 
 
-def test_router_is_the_pinned_official_image_with_our_config():
-    router = load_compose()["services"]["zenohd"]
+@pytest.mark.parametrize("name", sorted(ROUTERS))
+def test_router_is_the_pinned_official_image_with_our_config(name):
+    router = load_compose()["services"][name]
     assert router["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
     config_path = option(router["command"], "-c")
     assert mounts(router)[config_path] == "./zenohd.json5"
-    assert any(p.endswith(":7447") for p in router["ports"])
-    assert all(str(p).startswith("127.0.0.1:") for p in router["ports"]), "publish the router on loopback only"
+    assert all(str(p).startswith("127.0.0.1:") for p in router.get("ports", [])), "publish a router on loopback only"
     assert "7447" in " ".join(router["healthcheck"]["test"])
+
+
+def test_site_routers_connect_to_the_cloud_router():
+    """The edge/cloud shape: each site router dials the cloud router, which listens (and is the one on the host)."""
+    services = load_compose()["services"]
+    cloud = services[CLOUD_ROUTER]
+    assert "--connect" not in cloud["command"] and "-e" not in cloud["command"]
+    assert any(p.endswith(":7447") for p in cloud["ports"])
+    for name in SITE_ROUTERS:
+        assert option(services[name]["command"], "--connect") == f"tcp/{CLOUD_ROUTER}:7447", name
+        assert not services[name].get("ports"), f"{name}: only the cloud router is published on the host"
 
 
 def test_ducf_services_share_image_environment_and_config():
@@ -104,10 +123,12 @@ def test_ducf_services_share_image_environment_and_config():
     for name in DUCF_SERVICES:
         s = services[name]
         assert s["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}, name
-        assert s["environment"]["DUCF_CONNECT"] == "tcp/zenohd:7447", name
+        assert s["environment"]["DUCF_CONNECT"] == f"tcp/{router_of(name)}:7447", name
         assert s["environment"]["DUCF_CONFIG"] == "/config/ducf.toml", name
         assert mounts(s)["/config/ducf.toml"] == "${DUCF_TOML:-./ducf.toml}", name
-        assert "zenohd" in s["depends_on"], name
+        # a dependency on a site router would stop the secured profile (which turns them off) from starting
+        assert set(s.get("depends_on", {})) <= {CLOUD_ROUTER}, name
+    assert CLOUD_ROUTER in services["aggregator"]["depends_on"]
 
 
 def test_commands_run_each_tier_with_its_intersection_and_density():
@@ -143,7 +164,7 @@ def test_healthchecks_expect_each_services_liveliness_token():
     role_of = {"aggregator": keys.ROLE_CA, "trainer": keys.ROLE_ET, "vehicle": keys.ROLE_VI}
     for name, argv in checks.items():
         assert argv[:2] == ["ducf", "status"]
-        assert option(argv, "--connect") == "tcp/zenohd:7447"
+        assert option(argv, "--connect") == f"tcp/{router_of(name)}:7447", f"{name}: ask the router it connects to"
         assert float(option(argv, "--timeout")) > 0
         role, _, node = option(argv, "--expect").partition("/")
         assert role == role_of[name.split("-")[0]], name
@@ -168,13 +189,25 @@ def test_secure_override_adds_tls_to_every_command_and_healthcheck():
     for name in DUCF_SERVICES:
         tls = [a for o in sp.client_overrides(sp.CONTAINER_CERT_DIR, name) for a in ("--set", o)]
         assert secure_cmds[name] == base_cmds[name] + tls, f"{name}: the secure command drifted from the base one"
-        expected_check = [a if a != "tcp/zenohd:7447" else "tls/zenohd:7447" for a in base_checks[name]] + tls
+        # single-router: every service, a site's too, connects to the cloud router over TLS
+        expected_check = [a if a != f"tcp/{router_of(name)}:7447" else "tls/zenohd:7447" for a in base_checks[name]] + tls
         assert secure_checks[name] == expected_check, name
         assert secure[name]["environment"]["DUCF_CONNECT"] == "tls/zenohd:7447"
         certs = mounts(secure[name])
         assert set(certs) == {f"/certs/{f}" for f in ("ca.pem", f"{name}.pem", f"{name}.key")}, \
             f"{name} must mount only the CA and its own certificate and key"
         assert all(v.endswith(":ro") for v in secure[name]["volumes"])
+
+
+def test_secure_override_turns_the_plain_site_routers_off():
+    """The secured profile stays single-router: no plain router runs beside the TLS one, and nothing
+    depends on one (compose refuses a dependency on a service its profiles leave out)."""
+    base, secure = load_compose()["services"], load_compose(SECURE_COMPOSE)["services"]
+    for name in SITE_ROUTERS:
+        assert secure[name].get("profiles"), f"{name} would run, plain, under the secured profile"
+    for name in DUCF_SERVICES:
+        deps = {*base[name].get("depends_on", {}), *secure[name].get("depends_on", {})}
+        assert not deps & SITE_ROUTERS, name
 
 
 def test_secure_override_switches_the_router_config():
@@ -187,8 +220,12 @@ def test_secure_override_switches_the_router_config():
 @pytest.mark.parametrize("compose", [COMPOSE, SECURE_COMPOSE], ids=["plain", "secure"])
 def test_router_command_closes_the_admin_space(compose):
     """zenohd opens its admin space read-only whatever the config file says, unless told otherwise."""
-    command = load_compose(compose)["services"]["zenohd"]["command"]
-    assert option(command, "--adminspace-permissions") == "none", f"{compose.name}: {command}"
+    services = load_compose(compose)["services"]
+    routers = [name for name in services if name in ROUTERS and "command" in services[name]]
+    assert CLOUD_ROUTER in routers and (compose != COMPOSE or set(routers) == ROUTERS)
+    for name in routers:
+        command = services[name]["command"]
+        assert option(command, "--adminspace-permissions") == "none", f"{compose.name}: {name}: {command}"
 
 
 # ------------------------------------------------------------------------------ router configs
