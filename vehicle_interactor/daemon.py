@@ -165,7 +165,7 @@ class VehicleInteractor:
 
     def run_episode(self, episode: int) -> None:
         vc, dt = self.cfg.vehicle, self.cfg.world.dt
-        world = World(self.cfg, [self.density], seed=[vc.seed * 100_003 + episode])
+        world = World(self.cfg, [self.density], seed=[vc.seed * 100_003 + episode], engine=vc.engine)
         start = time.monotonic()
         steps = int(round(self.cfg.episode_seconds / dt))
         for i in range(steps):

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from vehicle_interactor import kernels
 from vehicle_interactor.arrivals import ArrivalProcess
 from vehicle_interactor.cyber_lane import FrontBack, cyber_lane, cyber_lane_state
 from vehicle_interactor.fleet import Fleet
@@ -75,7 +74,11 @@ class World:
         self.engine = engine
         self.fleet = Fleet.empty(b, capacity)
         self.exited = np.zeros(self.fleet.active.shape, dtype=bool)  # compiled engine: who left this step
-        self.params = kernels.world_params(config)
+        self.kernels = self.params = None
+        if engine == "compiled":  # numba is imported by the compiled engine only: ~100 MB a process
+            from vehicle_interactor import kernels
+
+            self.kernels, self.params = kernels, kernels.world_params(config)
         self.queued = 0  # arrivals waiting in all entry queues
         self.queue_time = np.zeros((b, N_LANES, 8))
         self.queue_id = np.zeros((b, N_LANES, 8), dtype=np.int64)
@@ -265,7 +268,7 @@ class World:
         if self.queued:
             self._enter_compiled(now)
         f, needs_state, paper = self.fleet, want_experience or mode != "rule", self.rule.variant == "paper"
-        k, egos, state, a_rule, front_back = kernels.observe(
+        k, egos, state, a_rule, front_back = self.kernels.observe(
             f.active, f.position, f.velocity, f.acceleration, f.last_action, f.plan_time,
             now, self.params, self.config.state.n_neighbors, needs_state, paper,
         )  # fmt: skip
@@ -285,7 +288,7 @@ class World:
             a_model = np.zeros(a_rule.shape)
         action = np.ascontiguousarray(mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon), dtype=float)
         t, later = self.tally, self.time
-        kernels.advance(
+        self.kernels.advance(
             f.active, f.position, f.velocity, f.acceleration, f.last_action, f.steps, f.jerk_sq_sum, f.collided,
             f.arrival_time, f.plan_time, egos, action, k, later, self.params,
             t.collided, t.completed, t.velocity_sum, t.jerk_sum_sum, t.jerk_per_step_sum, self.exited,
@@ -300,7 +303,7 @@ class World:
     def _enter_compiled(self, now: float) -> None:
         while True:
             f, reserve = self.fleet, self.rule.variant == "default"
-            admitted = kernels.admit(
+            admitted = self.kernels.admit(
                 f.active, f.position, f.velocity, f.acceleration, f.last_action, f.vehicle_id, f.arrival_time,
                 f.entry_time, f.steps, f.jerk_sq_sum, f.collided, f.plan_time,
                 self.queue_time, self.queue_id, self.queue_head, self.queue_count, self.tally.vehicles, now, self.params, reserve,
