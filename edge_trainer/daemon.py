@@ -181,8 +181,11 @@ class EdgeTrainer:
                     self.run_id, self.last_round = msg.run_id, -1
                     self.round = None
                     self.persist()
-                # an idle trainer also redoes its last round: the aggregator re-runs a round it lost
-                fresh = msg.round > self.round.round if self.round is not None else msg.round >= self.last_round
+                # an idle trainer also redoes its last round when the aggregator re-runs (re-pushes) a round it
+                # lost; a looked-up copy of a round we already finished is only the aggregator still waiting
+                redo_ok = not looked_up
+                fresh = (msg.round > self.round.round if self.round is not None
+                         else msg.round > self.last_round or (redo_ok and msg.round == self.last_round))
                 if fresh:
                     self.pending_round = msg
         if problem is not None:
