@@ -244,5 +244,7 @@ def chaos(
             rounds = PoisonedTrainer(session, intersection, poison, density).run(seconds, stop=lambda: bool(stop))
             typer.echo(f"poisoned_rounds={rounds}")
             return
-        sent = HostilePeer(session, seed, extreme_share).run(count, seconds, rate, stop=lambda: bool(stop))
-    typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()))
+        peer = HostilePeer(session, seed, extreme_share)
+        sent = peer.run(count, seconds, rate, stop=lambda: bool(stop))
+    # what was sent, and the key kinds it had learned (and so attacked), e.g. ducf/cloud/round
+    typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()) + " kinds=" + ",".join(sorted(peer.templates)))
