@@ -16,6 +16,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
+STRATEGY_NAMES = ("density", "uniform", "samples", "median", "trimmed_mean")  # cloud_aggregator.strategies has one each
+
+
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names it."""
 
@@ -127,7 +130,7 @@ class VehicleParams(_Section):
 
 class FederationParams(_Section):
     rounds: int = Field(10, ge=1)
-    strategy: Literal["density", "uniform", "samples", "median", "trimmed_mean"] = "density"
+    strategy: Literal[STRATEGY_NAMES] = "density"
     trim_fraction: float = Field(
         0.2, ge=0, lt=0.5, description="β of trimmed_mean: ⌊β·N⌋ smallest and largest values dropped per coordinate"
     )

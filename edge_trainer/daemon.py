@@ -29,14 +29,13 @@ import zenoh
 
 from common import keys
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
-from common.config import DUCFConfig
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, STATE_DIM, Clock, EdgeModel, ExperienceBatch, LocalUpdate, RoundStart,
-                             Threshold)
+from common.config import STRATEGY_NAMES, DUCFConfig
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, STATE_DIM, Clock, EdgeModel,
+                             ExperienceBatch, LocalUpdate, RoundStart, Threshold)
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
 from common.validation import ROW_REASONS, Bounds, clock_problem, experience_record_problems, round_start_problem
 from common.zenoh_session import get_latest
-from cloud_aggregator.strategies import STRATEGIES
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
@@ -44,8 +43,8 @@ log = logging.getLogger("ducf.trainer")
 STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
 _EXPERIENCE_LEAF = "/experience"
 _RECORD_SIZE = EXPERIENCE_RECORD.itemsize
-RUN_LOOKUP_EVERY_S = 1.0
-KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in the log  # at most one query for the aggregator's run per second, whatever arrives
+RUN_LOOKUP_EVERY_S = 1.0  # at most one query for the aggregator's run per second, whatever arrives
+KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in the log
 
 
 class EdgeTrainer:
@@ -165,7 +164,7 @@ class EdgeTrainer:
             arrays = wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden))
         except ValueError as exc:  # CodecError: a wrong-shaped global model
             return self.rejects.refuse("round_start", getattr(exc, "reason", "wrong_shape"), exc)
-        problem = round_start_problem(self.bounds, msg, arrays, set(STRATEGIES))
+        problem = round_start_problem(self.bounds, msg, arrays, STRATEGY_NAMES)
         if problem is None and not looked_up and msg.run_id != self.run_id:
             self._run_lookup_due = True
             if self.run_id is None:
