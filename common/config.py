@@ -123,8 +123,8 @@ class VehicleParams(_Section):
     episodes: int = Field(0, ge=0, description="episodes to run; 0 runs until stopped")
     realtime: bool = Field(False, description="step at 10 Hz wall clock instead of as fast as possible")
     batched: bool = Field(False, description="one experience_batch message per step instead of one message per vehicle")
-    engine: Literal["compiled", "numpy"] = Field(
-        "compiled", description="world step: numba kernels (fast, ~170 MB a process) or the numpy reference (~70 MB)")
+    engine: Literal["numpy", "compiled"] = Field(
+        "numpy", description="world step: the numpy reference (~70 MB a process) or numba kernels (a third faster rounds, ~170 MB)")
     seed: int = 1
 
 
