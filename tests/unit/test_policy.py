@@ -113,5 +113,5 @@ def test_initial_arrays_follow_torchs_default_ranges_and_need_no_torch():
     assert np.abs(a["fc1.weight"]).max() <= 1 / np.sqrt(24) and np.abs(a["fc2.weight"]).max() <= 1 / 8
     assert (a["norm1.weight"] == 1).all() and (a["norm2.bias"] == 0).all()
     code = ("import sys, deploy.cli, common.policy, vehicle_interactor.daemon, cloud_aggregator.daemon, deploy.chaos; "
-            "sys.exit('torch' in sys.modules)")
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "a vehicle or aggregator import pulled in torch"
+            "sys.exit('torch' in sys.modules or 'numba' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "a vehicle or aggregator import pulled in torch or numba"
