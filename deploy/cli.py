@@ -6,7 +6,7 @@ import typer
 
 from cloud_aggregator.cli import aggregator
 from deploy.chaos import chaos
-from deploy.commands import router, status, up
+from deploy.commands import eval_, router, status, up
 from edge_trainer.cli import trainer
 from vehicle_interactor.cli import vehicle
 from vehicle_interactor.sim_cli import sim
@@ -14,6 +14,7 @@ from vehicle_interactor.sim_cli import sim
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="DUCF: density-aware federated imitation learning over Zenoh.")
 for command in (up, sim, vehicle, trainer, aggregator, router, status, chaos):
     app.command()(command)
+app.command("eval")(eval_)
 
 
 @app.callback()

@@ -151,6 +151,53 @@ def print_edge_cloud(console, summary: dict) -> None:
     console.print(sites)
 
 
+def eval_(
+    model: Annotated[Path, typer.Option(help="a model file (e.g. runs/up/global_model.ducf)")],
+    densities: Annotated[str, typer.Option(help="veh/lane/hour, comma-separated")] = "300,900,1500,2100",
+    modes: Annotated[str, typer.Option(help="driving modes, comma-separated: rule, model, model+rule")] = "rule,model+rule,model",
+    seeds: Annotated[int, typer.Option(help="held-out seeds per density (101, 102, …; no training run uses them)")] = 3,
+    seconds: Annotated[float, typer.Option(help="simulated seconds per seed")] = 120.0,
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON rows")] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Evaluate a model file: collisions, velocity and discomfort per density and mode, on held-out seeds."""
+    from common.codec import CodecError
+    from common.model_file import read_model_file
+    from deploy.launcher import EVAL_MODES, evaluate
+
+    setup_logging(False, "WARNING")
+    cfg = daemon_config(config, set_, None)
+    try:
+        weights = read_model_file(model)
+    except OSError as exc:
+        fail(f"cannot read --model {model}: {exc.strerror or exc}")
+    except CodecError as exc:
+        fail(f"--model {model} is not a DUCF model file: {exc}")
+    try:
+        wanted = [float(d) for d in densities.split(",") if d.strip()]
+    except ValueError:
+        fail(f"--densities must be numbers separated by commas, got {densities!r}")
+    chosen = tuple(m.strip() for m in modes.split(",") if m.strip())
+    if not wanted or any(d <= 0 for d in wanted):
+        fail(f"--densities must be positive veh/lane/hour, got {densities!r}")
+    if not chosen or any(m not in EVAL_MODES for m in chosen):
+        fail(f"--modes must be among {', '.join(EVAL_MODES)}, got {modes!r}")
+    if seeds < 1 or not seconds > 0:
+        fail("--seeds must be ≥ 1 and --seconds > 0")
+    try:
+        rows = evaluate(cfg, weights, wanted, seconds, seeds, chosen)
+    except ValueError as exc:  # weights of another shape than the configured policy
+        fail(f"--model {model}: {exc}")
+    if as_json:
+        typer.echo(json.dumps(rows))
+        return
+    for r in rows:
+        typer.echo(f"density={r['density']:g} mode={r['mode']} vehicles={r['vehicles']} collided={r['collided']} "
+                   f"collision_ratio={r['collision_ratio']:.4f} mean_velocity={r['mean_velocity']:.2f} "
+                   f"discomfort_per_step={r['discomfort_per_step']:.3f}")
+
+
 def router(
     listen: Annotated[Optional[list[str]], typer.Option(help="endpoint(s) to listen on")] = None,
     zenoh_config: Annotated[Optional[Path], typer.Option(help="a zenohd-style JSON5 config file")] = None,

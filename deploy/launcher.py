@@ -496,8 +496,13 @@ def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: l
     }
 
 
-def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int) -> list[dict]:
-    """Drive the final global model in each mode at each density (seeds as one batch), beside the rule."""
+EVAL_MODES = ("rule", "model+rule", "model")
+HELD_OUT_SEED = 101  # evaluation seeds 101, 102, …: no training run uses them (vehicles seed vehicle.seed·100003 + episode)
+
+
+def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int,
+             modes: tuple[str, ...] = EVAL_MODES) -> list[dict]:
+    """Drive a model in each mode at each density on held-out seeds (run as one batch), beside the rule."""
     import numpy as np
 
     from common.policy import NumpyPolicy
@@ -506,8 +511,9 @@ def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int) -
     policy = NumpyPolicy(weights, hidden=cfg.learning.hidden)
     rows = []
     for density in densities:
-        for mode in ("rule", "model+rule", "model"):
-            runs = World(cfg, [density] * seeds, seed=list(range(101, 101 + seeds))).run(seconds, mode=mode, model=policy)
+        for mode in modes:
+            world = World(cfg, [density] * seeds, seed=list(range(HELD_OUT_SEED, HELD_OUT_SEED + seeds)))
+            runs = world.run(seconds, mode=mode, model=policy)
             row = {"density": density, "mode": mode, "seeds": seeds, "seconds": seconds,
                    "vehicles": int(sum(r["vehicles"] for r in runs)), "collided": int(sum(r["collided"] for r in runs))}
             for key in ("collision_ratio", "mean_velocity", "discomfort_per_step", "discomfort_sum"):
