@@ -26,7 +26,8 @@ import time
 from pathlib import Path
 
 from common.zenoh_session import free_tcp_port
-from deploy.launcher import DEFAULT_INTERSECTIONS, TrafficWatcher, run_up
+from deploy.launcher import DEFAULT_INTERSECTIONS, run_up
+from deploy.watcher import TrafficWatcher
 from experiments.quality import model_quality
 
 SCENARIOS = ("none", "chaos", "kill-vehicle-D", "kill-trainer-D", "kill-aggregator")

@@ -24,7 +24,8 @@ import numpy as np
 
 from common.codec import wire_to_arrays
 from common.zenoh_session import free_tcp_port
-from deploy.launcher import DEFAULT_INTERSECTIONS, TrafficWatcher, run_up
+from deploy.launcher import DEFAULT_INTERSECTIONS, run_up
+from deploy.watcher import TrafficWatcher
 from experiments.quality import model_quality
 
 log = logging.getLogger("ducf.experiments.poisoning")

@@ -18,7 +18,8 @@ import yaml
 import zenoh
 
 from common.zenoh_session import free_tcp_port
-from deploy.launcher import TrafficWatcher, run_up
+from deploy.launcher import run_up
+from deploy.watcher import TrafficWatcher
 from deploy.topology import ByteRelay
 from tests.integration.harness import FAST, wait_for
 

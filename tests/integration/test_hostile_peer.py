@@ -11,7 +11,8 @@ import pytest
 
 from common.codec import wire_to_arrays
 from common.zenoh_session import free_tcp_port
-from deploy.launcher import TrafficWatcher, run_up
+from deploy.launcher import run_up
+from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, refused, wait_for
 
 pytestmark = pytest.mark.integration

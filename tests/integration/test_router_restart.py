@@ -3,7 +3,8 @@
 import pytest
 
 from common.zenoh_session import free_tcp_port
-from deploy.launcher import Processes, TrafficWatcher
+from deploy.launcher import Processes
+from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, log_events, wait_for
 
 pytestmark = pytest.mark.integration

@@ -13,7 +13,8 @@ from contextlib import closing
 
 import pytest
 
-from deploy.launcher import TrafficWatcher, run_up
+from deploy.launcher import run_up
+from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, log_events
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]

@@ -7,7 +7,8 @@ import sqlite3
 import numpy as np
 import pytest
 
-from deploy.launcher import Processes, TrafficWatcher, run_up
+from deploy.launcher import Processes, run_up
+from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, arrays, log_events, refused, wait_for
 
 pytestmark = pytest.mark.integration

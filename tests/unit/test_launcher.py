@@ -18,7 +18,6 @@ from common.policy import expected_shapes
 from deploy.launcher import (
     Processes,
     Tier,
-    TrafficWatcher,
     backoff_s,
     by_round,
     completed_rounds,
@@ -26,6 +25,7 @@ from deploy.launcher import (
     merge_incarnations,
     supervise,
 )
+from deploy.watcher import TrafficWatcher
 
 SHAPES = expected_shapes(4)
 
