@@ -83,7 +83,7 @@ def main() -> None:
             print(json.dumps({k: v for k, v in row.items() if k != "honest_update_norms"}), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "poisoning.json").write_text(json.dumps(rows, indent=1))
-    print(f"\n| attack | strategy | rounds (with attacker) | imitation MSE | max abs w | model+rule collided / vehicles | disc/step (rule) |")
+    print("\n| attack | strategy | rounds (with attacker) | imitation MSE | max abs w | model+rule collided / vehicles | disc/step (rule) |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(f"| {r['attack']} | {r['strategy']} | {r['rounds']} ({r['rounds_with_attacker']}) | {r['imitation_mse']:.4f} | "

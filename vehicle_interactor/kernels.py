@@ -338,7 +338,6 @@ def observe(active, position, velocity, acceleration, last_action, plan_time, no
     bits = 1
     while (1 << bits) < m:  # max(1, (m - 1).bit_length())
         bits += 1
-    col_mask = (np.int64(1) << bits) - 1
     scratch_f = np.empty(1)
     scratch_i = scratch_f.view(np.int64)
     inf_key = (_float_bits(np.inf, scratch_f, scratch_i) >> bits) << bits
