@@ -88,27 +88,24 @@ class ExperienceStore:
     # ------------------------------------------------------------------------------- open / close
 
     def _load(self) -> None:
-        """Quarantine what fails validation, trim to the bound (it may have been lowered since), fill the mirror."""
+        """Read the file once: quarantine what fails validation, trim to the bound (it may have been lowered
+        since), fill the mirror with the rest."""
         with self._lock, self._transaction():
-            self._quarantine_invalid()
-            (count,) = self._db.execute("SELECT count(*) FROM experience").fetchone()
-            self._trim_db(count)
-            rows = self._db.execute("SELECT state, action FROM experience ORDER BY id").fetchall()
-        n = len(rows)
+            rows = self._db.execute("SELECT id, vehicle, sim_time, state, action, loss FROM experience ORDER BY id").fetchall()
+            states, actions = self._quarantine_invalid(rows)
+            self._trim_db(len(actions))  # the oldest rows left are the first of `states`
+        states, actions = states[-self.max_records:], actions[-self.max_records:]
+        n = len(actions)
         self._grow(n)
-        if n:
-            self._states[:n] = np.frombuffer(b"".join(r[0] for r in rows), dtype=_F32).reshape(n, STATE_DIM)
-            self._actions[:n] = [r[1] for r in rows]
+        self._states[:n], self._actions[:n] = states, actions
         self._n = n
         if self.quarantined:
             log.warning("experience store %s: quarantined %s", self.path, self.quarantined)
         log.info("experience store %s opened with %d records (%d ever added)", self.path, n, self.total_added)
 
-    def _quarantine_invalid(self) -> None:
-        """Move every row that is malformed or fails the bounds into ``quarantine`` (inside the caller's transaction)."""
-        rows = self._db.execute("SELECT id, vehicle, sim_time, state, action, loss FROM experience ORDER BY id").fetchall()
-        if not rows:
-            return
+    def _quarantine_invalid(self, rows: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+        """Move every row that is malformed or fails the bounds into ``quarantine`` (inside the caller's
+        transaction); the states and actions of the rows kept, oldest first."""
         reasons: dict[int, str] = {}
         usable = []
         for r in rows:
@@ -118,25 +115,26 @@ class ExperienceStore:
                 usable.append(r)
             else:
                 reasons[r[0]] = "malformed_row"
-        if usable:
-            states = np.frombuffer(b"".join(r[3] for r in usable), dtype=_F32).reshape(-1, STATE_DIM)
-            column = lambda i: np.array([np.nan if r[i] is None else r[i] for r in usable], dtype=np.float64)  # noqa: E731
-            if self.bounds is not None:
-                problems = experience_row_problems(self.bounds, states, column(4), column(2), column(5))
-            else:  # no bounds: still never train on a non-finite row
-                finite = np.isfinite(states).all(axis=1) & np.isfinite(column(4)) & np.isfinite(column(2))
-                problems = np.where(finite, -1, 0)
-            for r, p in zip(usable, problems):
-                if p >= 0:
-                    reasons[r[0]] = ROW_REASONS[p]
-        if not reasons:
-            return
-        bad = [(reason, rid) for rid, reason in reasons.items()]
-        self._db.executemany("INSERT OR REPLACE INTO quarantine (id, vehicle, sim_time, state, action, loss, reason) "
-                             "SELECT id, vehicle, sim_time, state, action, loss, ? FROM experience WHERE id = ?", bad)
-        self._db.executemany("DELETE FROM experience WHERE id = ?", [(rid,) for rid in reasons])
-        for reason in reasons.values():
-            self.quarantined[reason] = self.quarantined.get(reason, 0) + 1
+        states = np.frombuffer(b"".join(r[3] for r in usable), dtype=_F32).reshape(-1, STATE_DIM)
+        column = lambda i: np.array([np.nan if r[i] is None else r[i] for r in usable], dtype=np.float64)  # noqa: E731
+        actions = column(4)
+        if self.bounds is not None:
+            problems = experience_row_problems(self.bounds, states, actions, column(2), column(5))
+        else:  # no bounds: still never train on a non-finite row
+            finite = np.isfinite(states).all(axis=1) & np.isfinite(actions) & np.isfinite(column(2))
+            problems = np.where(finite, -1, 0)
+        for r, p in zip(usable, problems):
+            if p >= 0:
+                reasons[r[0]] = ROW_REASONS[p]
+        if reasons:
+            bad = [(reason, rid) for rid, reason in reasons.items()]
+            self._db.executemany("INSERT OR REPLACE INTO quarantine (id, vehicle, sim_time, state, action, loss, reason) "
+                                 "SELECT id, vehicle, sim_time, state, action, loss, ? FROM experience WHERE id = ?", bad)
+            self._db.executemany("DELETE FROM experience WHERE id = ?", [(rid,) for rid in reasons])
+            for reason in reasons.values():
+                self.quarantined[reason] = self.quarantined.get(reason, 0) + 1
+        keep = problems < 0
+        return states[keep], actions[keep].astype(np.float32)
 
     def close(self) -> None:
         with self._lock:
