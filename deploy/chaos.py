@@ -21,7 +21,10 @@ import msgpack
 import numpy as np
 import typer
 
-from common.messages import EXPERIENCE_MARKER, EXPERIENCE_RECORD, STATE_DIM, WireTensor, weights_checksum
+from common import keys
+from common.codec import CodecError, decode, encode, weights_to_wire, wire_to_arrays
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, STATE_DIM, LocalUpdate, RoundStart, WireTensor,
+                             weights_checksum)
 from common.runtime import ConfigOpt, ConnectOpt, SetOpt, StopFlag, daemon_config, fail, setup_logging
 
 log = logging.getLogger("ducf.chaos")
@@ -171,10 +174,6 @@ class PoisonedTrainer:
             self._pending.append(sample.payload.to_bytes())
 
     def answer(self, payload: bytes) -> None:
-        from common import keys
-        from common.codec import CodecError, decode, encode, weights_to_wire, wire_to_arrays
-        from common.messages import LocalUpdate, RoundStart
-
         try:
             msg = decode(payload, RoundStart)
         except CodecError:
@@ -188,8 +187,6 @@ class PoisonedTrainer:
         log.info("poisoned_update round=%d kind=%s density=%g", msg.round, self.kind, self.density)
 
     def run(self, seconds: float, stop: Callable[[], bool] = lambda: False) -> int:
-        from common import keys
-
         sub = self.session.declare_subscriber(keys.CLOUD_ROUND, self.on_round)
         token = self.session.liveliness().declare_token(keys.alive(keys.ROLE_ET, self.x))
         deadline = time.monotonic() + seconds
