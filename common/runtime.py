@@ -120,19 +120,61 @@ def masked(cfg: DUCFConfig) -> dict[str, Any]:
     return data
 
 
-class StopFlag:
-    """Set by SIGINT/SIGTERM (or by code); daemons poll it between units of work."""
+# How long a daemon may take to stop once signalled before it ends itself (the launcher kills at 15 s).
+STOP_GRACE_S = 10.0
 
-    def __init__(self, install: bool = True) -> None:
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by code); daemons poll it between units of work.
+
+    With `exit_grace_s`, a signal is also seen by a watcher thread through the wakeup fd, so it is noticed
+    even while the main thread sits in native code (a blocking Zenoh put or close), and the process ends
+    itself `exit_grace_s` later if it has not yet: a daemon persists what it must as it goes, so a forced
+    exit loses at most its last counters, which it writes first when it can."""
+
+    def __init__(self, install: bool = True, exit_grace_s: float | None = None) -> None:
         self.event = threading.Event()
         self.signal: str | None = None
+        self.on_forced_exit: Any = None  # called (best effort) just before a forced exit
+        self._grace = exit_grace_s
+        self._armed = threading.Lock()
         if install and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._handle)
+            if exit_grace_s is not None:
+                read_fd, write_fd = os.pipe()
+                os.set_blocking(write_fd, False)
+                signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+                threading.Thread(target=self._watch_signals, args=(read_fd,), name="stop-watch", daemon=True).start()
 
     def _handle(self, signum: int, _frame: Any) -> None:
         self.signal = signal.Signals(signum).name
         self.event.set()
+
+    def _watch_signals(self, read_fd: int) -> None:
+        while True:
+            data = os.read(read_fd, 1)
+            if not data:
+                return
+            if data[0] in (signal.SIGINT, signal.SIGTERM):
+                self.signal = signal.Signals(data[0]).name
+                self.event.set()
+                self.exit_after_grace(EXIT_OK)
+
+    def exit_after_grace(self, code: int) -> None:
+        """Arm (once) the forced exit: in `exit_grace_s` the process ends with `code` whatever it is doing."""
+        if self._grace is None or not self._armed.acquire(blocking=False):
+            return
+        threading.Thread(target=self._force_exit, args=(code,), name="stop-grace", daemon=True).start()
+
+    def _force_exit(self, code: int) -> None:
+        time.sleep(self._grace)
+        try:
+            if self.on_forced_exit is not None:
+                self.on_forced_exit()
+            event(logging.getLogger("ducf"), "exit_forced", logging.WARNING, grace_s=self._grace, exit_code=code)
+        finally:
+            exit_now(code)
 
     def set(self) -> None:
         self.event.set()
@@ -215,13 +257,14 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     if os.environ.get("DUCF_DRY_RUN"):  # the command line and config are valid: stop before connecting
         event(logger, "dry_run", daemon=name)
         return
-    stop = StopFlag()
+    stop = StopFlag(exit_grace_s=STOP_GRACE_S)
     session = open_with_retry(cfg, stop, connect_timeout_s, logger)
     code = EXIT_OK
     daemon = None
     stats_queryable = None
     try:
         daemon = build(session, stop)
+        stop.on_forced_exit = lambda: write_json(stats, daemon.stats())
         stats_queryable = serve_stats(session, daemon)
         daemon.run()
     except typer.Exit:
@@ -236,6 +279,8 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         logger.exception("crashed")
         code = EXIT_ERROR
     finally:
+        stop.exit_after_grace(code)  # closing a session has been seen to hang: never for longer than the grace
+        stop.on_forced_exit = None
         if stats_queryable is not None:
             stats_queryable.undeclare()
         if daemon is not None:
