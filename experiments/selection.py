@@ -96,7 +96,8 @@ def analyse(runs: dict[str, list[dict]], ps: dict[str, float | None], local_step
             "overall": overall(rs),
         }
         if baseline and label != baseline and ok(runs[baseline]) and good:
-            row["loss_last_minus_p0"] = welch(last_losses(rs), last_losses(runs[baseline])).as_dict()
+            if last_losses(rs) and last_losses(runs[baseline]):
+                row["loss_last_minus_p0"] = welch(last_losses(rs), last_losses(runs[baseline])).as_dict()
             row["minus_p0"] = {mode: {key: welch(per_run(rs, mode, key), per_run(runs[baseline], mode, key)).as_dict()
                                       for key in ("collision_ratio", "discomfort_per_step")} for mode in ("model", "model+rule")}
         out[label] = row

@@ -102,7 +102,8 @@ def write(out: Path, results: dict) -> None:
 
 def copy_figures(results: dict, out: Path, dest: Path) -> list[Path]:
     dest.mkdir(parents=True, exist_ok=True)
-    copied = [Path(shutil.copy2(out / f, dest / f)) for part in results["parts"].values() for f in part.get("figures", [])]
+    copied = [Path(shutil.copy2(out / f, dest / f)) for part in results["parts"].values() for f in part.get("figures", [])
+              if (out / f).exists()]
     event(log, "figures_copied", to=str(dest), files=len(copied))
     return copied
 

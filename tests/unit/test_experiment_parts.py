@@ -183,3 +183,22 @@ def test_experiment_command_refuses_bad_input_with_exit_2(tmp_path):
     bad_set = runner.invoke(app, ["experiment", "rule", "--quick", "--out", str(tmp_path), "--set", "learning.lr=-1"])
     assert bad_set.exit_code == 2
     assert not (tmp_path / "results.json").exists()
+
+
+def test_a_part_run_into_a_folder_replaces_only_its_entry(tmp_path):
+    """The rule part (no training: a few seconds) into a folder whose results.json already holds fl."""
+    from experiments.suite import run_parts
+
+    local = {"300": [record(f"l300-{s}", 3.0 + 0.01 * s) for s in range(3)]}
+    fed = {st: [record(f"{st}{s}", 1.0 + 0.01 * s) for s in range(3)] for st in fl.STRATEGIES}
+    earlier = {"meta": {"versions": {}}, "parts": {"fl": {**fl.analyse(fed, local, RULE_ROWS, DENSITIES), "wall_s": 5.0}},
+               "runs": {"l300-0": local["300"][0]}}
+    (tmp_path / "results.json").write_text(json.dumps(clean(earlier)))
+    tiny = replace(QUICK, rule_seeds=2, rule_seconds=5.0, eval_densities=(300.0,))
+    run_parts(["rule"], tmp_path, tiny, figures_to=tmp_path / "docs", progress=False)
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["parts"]) == {"fl", "rule"} and "l300-0" in results["runs"]
+    assert results["parts"]["rule"]["profile"]["rule_seeds"] == 2 and results["meta"]["last_invocation"]["parts"] == ["rule"]
+    text = (tmp_path / "report.md").read_text()
+    assert text.index("## The rule") < text.index("## Federated against local training")
+    assert (tmp_path / "docs" / "rule.png").read_bytes().startswith(PNG) and not (tmp_path / "docs" / "fl_perf.png").exists()
