@@ -82,7 +82,7 @@ class SyntheticTrainers:
         for r in self.fit_results(global_arrays):
             msg = LocalUpdate(run_id=start.run_id, round=start.round, intersection=r.intersection,
                               weights=weights_to_wire(r.arrays), density=r.density, samples=r.samples,
-                              train_loss=r.train_loss, steps=self.local_steps)
+                              train_loss=r.train_loss, steps=self.local_steps, state_features=start.state_features)
             out.append((keys.cloud_update(r.intersection), encode(msg)))
         return out
 

@@ -26,12 +26,12 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, encode, weights_to_wire, wire_to_arrays
+from common.codec import RejectCounter, encode, weights_to_wire
 from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag, event, wait_until
-from common.validation import Bounds, local_update_problem
+from common.validation import Bounds, decode_model, local_update_problem
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
 from cloud_aggregator.strategies import FitResult, make_strategy, update_norm
 
@@ -88,17 +88,13 @@ class CloudAggregator:
 
     # ------------------------------------------------------------------ wire inputs
     def on_update(self, sample: zenoh.Sample) -> None:
-        msg = self.rejects.decode(sample.payload.to_bytes(), LocalUpdate, "local_update")
-        if msg is None:
+        sender = keys.parse_cloud_update_key(sample.key_expr)
+        got = decode_model(self.rejects, sample.payload.to_bytes(), LocalUpdate, "local_update", self.shapes,
+                           lambda m, a: "key_mismatch" if sender != m.intersection else local_update_problem(self.bounds, m, a))
+        if got is None:
             return
-        if keys.parse_cloud_update_key(sample.key_expr) != msg.intersection:
-            return self.rejects.refuse("local_update", "key_mismatch", sample.key_expr)
-        try:
-            arrays = wire_to_arrays(msg.weights, self.shapes)
-        except ValueError as exc:  # CodecError: wrong names or shapes
-            return self.rejects.refuse("local_update", getattr(exc, "reason", "wrong_shape"), exc)
-        problem = local_update_problem(self.bounds, msg, arrays)
-        if problem is None and msg.run_id != self.run_id:
+        (msg, arrays), problem = got, None
+        if msg.run_id != self.run_id:
             problem = "other_run"
         with self._lock:
             if problem is None and msg.round != self.open_round:
@@ -175,7 +171,7 @@ class CloudAggregator:
             self.results, self.open_round = {}, r
             expected = self.expected = set(self.alive_trainers)
         msg = RoundStart(run_id=self.run_id, round=r, weights=weights_to_wire(self.arrays), deadline_s=fed.round_deadline_s,
-                         strategy=self.strategy.name, global_version=self.version)
+                         strategy=self.strategy.name, global_version=self.version, state_features=self.cfg.state.features)
         self._round_payload = encode(msg)
         self.session.put(keys.CLOUD_ROUND, self._round_payload, congestion_control=zenoh.CongestionControl.BLOCK)
         event(log, "round_started", round=r, trainers=sorted(expected), deadline_s=fed.round_deadline_s)
@@ -209,7 +205,8 @@ class CloudAggregator:
         return sum(n for label, n in self.rejects.snapshot().items() if label.startswith("local_update:"))
 
     def global_message(self, r: int) -> GlobalModel:
-        return GlobalModel(run_id=self.run_id, round=r, version=self.version, weights=weights_to_wire(self.arrays), strategy=self.strategy.name)
+        return GlobalModel(run_id=self.run_id, round=r, version=self.version, weights=weights_to_wire(self.arrays),
+                           strategy=self.strategy.name, state_features=self.cfg.state.features)
 
     def stats(self) -> dict:
         return {"role": keys.ROLE_CA, "strategy": self.strategy.name, "next_round": self.next_round,

@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, MESSAGE_TYPES, SCHEMA_VERSION,
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, MESSAGE_TYPES, SCHEMA_VERSION,
                              WireTensor, WireWeights, weights_checksum)
 
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
@@ -92,8 +92,9 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
         raise CodecError(f"invalid {kind}: {_one_line(exc)}") from None
 
 
-def decode_experiences(data: bytes) -> np.ndarray:
-    """The :data:`~common.messages.EXPERIENCE_RECORD` records in ``data`` (one or more), form-checked only."""
+def decode_experiences(data: bytes, features: str = "paper") -> np.ndarray:
+    """The :data:`~common.messages.EXPERIENCE_RECORD` records in ``data`` (one or more) of the state layout
+    `features`, form-checked only."""
     size = EXPERIENCE_RECORD.itemsize
     if not data or len(data) % size:
         first = data[:1]
@@ -101,9 +102,15 @@ def decode_experiences(data: bytes) -> np.ndarray:
             raise CodecError("experience is a msgpack map: the sender speaks experience schema 1 (upgrade it)", "wire_form")
         raise CodecError(f"experience of {len(data)} bytes is not a whole number of {size}-byte records", "wire_form")
     records = np.frombuffer(data, dtype=EXPERIENCE_RECORD)
-    if (records["marker"] != EXPERIENCE_MARKER).any() or (records["version"] != EXPERIENCE_WIRE_VERSION).any():
-        raise CodecError(f"experience record marker/version is not {EXPERIENCE_MARKER:#x}/{EXPERIENCE_WIRE_VERSION}",
-                         "wire_version")
+    version = EXPERIENCE_WIRE_VERSIONS[features]
+    if (records["marker"] != EXPERIENCE_MARKER).any():
+        raise CodecError(f"experience record marker is not {EXPERIENCE_MARKER:#x}", "wire_version")
+    if (records["version"] != version).any():
+        other = {v: f for f, v in EXPERIENCE_WIRE_VERSIONS.items()}.get(int(records["version"][0]))
+        if other is not None:
+            raise CodecError(f"experience states have the {other!r} layout, this trainer's are {features!r} "
+                             "(state.features differs)", "other_state_features")
+        raise CodecError(f"experience record version is not {version}", "wire_version")
     return records
 
 

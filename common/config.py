@@ -86,6 +86,8 @@ class RuleParams(_Section):
     # Default expert: conflict-point time slots (docs/DESIGN-CHOICES.md)
     slot_separation: float = Field(0.45, gt=0, description="min time between two crossing vehicles at a conflict point (s)")
     lane_headway: float = Field(0.8, gt=0, description="min time between same-lane vehicles at their first conflict point (s)")
+    shield_slot_tolerance: float = Field(
+        0.1, ge=0, description="safety fallback: the rule takes over a model-driven vehicle this far off its slot (s)")
     comfort_accel: float = Field(2.0, gt=0, description="acceleration the planned profile uses (m/s²)")
     jerk_limit: float = Field(5.0, gt=0, description="max |Δa|/T of the default expert (m/s³)")
     tracking_gain: float = Field(1.5, gt=0, description="speed-tracking gain (1/s)")
@@ -97,6 +99,12 @@ class RuleParams(_Section):
 class StateParams(_Section):
     n_neighbors: Literal[5] = Field(5, description="d = 4·(1+n) = 24 is fixed by the wire format")
     pad_gap: float = Field(200.0, description="gap feature of an absent neighbour (m)")
+    features: Literal["paper", "reservation"] = Field(
+        "reservation",
+        description="paper: ego + 5 neighbours (d = 24, the paper's); reservation (default): ego + 4 neighbours + the "
+        "ego's slot reservation, what the default expert decides from — the model alone then drives without "
+        "collisions (docs/DESIGN-CHOICES.md, 'The learned policy')",
+    )
 
 
 class LearningParams(_Section):
@@ -106,17 +114,29 @@ class LearningParams(_Section):
     total_steps: int = Field(6000, ge=1, description="gradient steps over which lr decays linearly to lr_final")
     steps_per_sim_second: float = Field(10.0, gt=0, description="gradient steps per simulated second of experience")
     discard_factor: float = Field(0.0, ge=0, lt=1, description="p of Eq. 13")
+    selection: Literal["loss", "adaptive"] = Field(
+        "loss", description="loss: Eq. 13 alone; adaptive: also skip a vehicle's near-duplicate steps (docs/DESIGN-CHOICES.md)")
+    novelty_min_change: float = Field(
+        0.02, ge=0, description="adaptive: upload a step that changed by more than this (mean scaled state change, or action/3)")
+    novelty_high_loss: float = Field(0.05, ge=0, description="adaptive: always upload a step whose loss exceeds this")
     mix_epsilon: float = Field(0.5, ge=0, le=1, description="ε of Eq. (weighted_operation)")
     hidden: int = Field(64, ge=1)
     seed: int = 0
     publish_every: int = Field(50, ge=1, description="gradient steps between model/threshold publications to vehicles")
     max_lead_s: float = Field(2.0, ge=0, description="sim seconds a vehicle interactor may run ahead of its trainer's steps (0: free)")
+    init_model_file: str | None = Field(None, description="a fresh trainer starts from this model file (`ducf trainer --model`)")
+    dagger_rounds: int = Field(
+        3, ge=1, description="mode dagger: the model drives a share min(1, global version / this) of the vehicles")
+    shield: bool = Field(True, description="mode dagger: the rule takes over where the model's action would break "
+                                           "the vehicle's reservation or headway")
 
 
 class VehicleParams(_Section):
     """The vehicle interactor daemon."""
 
-    mode: Literal["rule", "model", "model+rule"] = Field("rule", description="driving mode (the rule drives while training)")
+    mode: Literal["rule", "model", "model+rule", "dagger"] = Field(
+        "dagger", description="driving mode; dagger: a growing share of vehicles driven by the model under the rule's "
+                            "safety fallback, every state labelled by the rule (learning from the states the model visits)")
     episode_seconds: float | None = Field(
         None, gt=0, description="simulated seconds per episode, metrics published after each (default: one round's worth)"
     )
@@ -126,6 +146,8 @@ class VehicleParams(_Section):
     engine: Literal["numpy", "compiled"] = Field(
         "numpy", description="world step: the numpy reference (~70 MB a process) or numba kernels (a third faster rounds, ~170 MB)")
     seed: int = 1
+    model_file: str | None = Field(None, description="drive this model file (`ducf vehicle --model`) until a newer model arrives")
+    learn: bool = Field(True, description="upload experience and pace on the trainer; false: only drive (a deployment)")
 
 
 class FederationParams(_Section):

@@ -83,7 +83,10 @@ Count = Annotated[int, Field(ge=0)]
 
 # Experience travels in a fixed binary record, not msgpack: it is the one message sent per vehicle per step.
 EXPERIENCE_MARKER = 0xC1  # a byte msgpack never uses: an older (msgpack) receiver refuses it as invalid msgpack
-EXPERIENCE_WIRE_VERSION = 1
+EXPERIENCE_WIRE_VERSION = 1  # the paper's state layout; the reservation layout travels as version 2
+EXPERIENCE_WIRE_VERSIONS = {"paper": 1, "reservation": 2}  # by `state.features`: a mixed fleet is refused
+StateFeatures = Literal["paper", "reservation"]  # which state a model reads (`state.features` of the config)
+RESERVATION_HORIZON_S = 15.0  # reservation layout: a slot further ahead than this reads as this far
 EXPERIENCE_VALUES = STATE_DIM + 2  # the state, the rule's action, the selection loss (NaN: none, no model yet)
 EXPERIENCE_RECORD = np.dtype([
     ("marker", "u1"), ("version", "u1"), ("model_version", "<u4"), ("sim_time", "<f8"),
@@ -92,12 +95,13 @@ EXPERIENCE_RECORD = np.dtype([
 
 
 def experience_records(states: np.ndarray, rule_actions: np.ndarray, losses: np.ndarray | None, sim_time: float,
-                       model_version: int) -> np.ndarray:
-    """n experience records (one vehicle step each) of :data:`EXPERIENCE_RECORD`; ``losses`` None: no model yet."""
+                       model_version: int, features: str = "paper") -> np.ndarray:
+    """n experience records (one vehicle step each) of :data:`EXPERIENCE_RECORD`; ``losses`` None: no model yet;
+    the version byte says which state layout (`features`) the states have."""
     states = np.asarray(states, dtype=np.float32).reshape(-1, STATE_DIM)
     n = states.shape[0]
     records = np.zeros(n, dtype=EXPERIENCE_RECORD)
-    records["marker"], records["version"] = EXPERIENCE_MARKER, EXPERIENCE_WIRE_VERSION
+    records["marker"], records["version"] = EXPERIENCE_MARKER, EXPERIENCE_WIRE_VERSIONS[features]
     records["model_version"], records["sim_time"] = model_version, sim_time
     records["values"][:, :STATE_DIM] = states
     records["values"][:, STATE_DIM] = rule_actions
@@ -127,7 +131,9 @@ class EdgeModel(_Wire):
     kind: Literal["edge_model"] = "edge_model"
     intersection: IntersectionId
     version: Count
+    global_version: Count = 0  # the global model these weights start from (or are): vehicles drive the newest
     weights: WireWeights
+    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
 
 
 class Threshold(_Wire):
@@ -175,6 +181,7 @@ class EdgeMetrics(_Wire):
     discarded: Count
     bytes_sent: Count
     model_version: Count = 0
+    global_version: Count = 0  # the global model the episode drove (or its edge model descends from)
 
 
 class RoundStart(_Wire):
@@ -186,6 +193,7 @@ class RoundStart(_Wire):
     deadline_s: Annotated[float, Field(gt=0)]
     strategy: Annotated[str, Field(min_length=1)]
     global_version: Count
+    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
 
 
 class LocalUpdate(_Wire):
@@ -199,6 +207,7 @@ class LocalUpdate(_Wire):
     samples: Count
     train_loss: NonNeg
     steps: Count
+    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
 
 
 class GlobalModel(_Wire):
@@ -209,6 +218,7 @@ class GlobalModel(_Wire):
     version: Count
     weights: WireWeights
     strategy: Annotated[str, Field(min_length=1)]
+    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
 
 
 Message = ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel

@@ -315,18 +315,21 @@ def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_j
 
 IntersectionOpt = Annotated[str, typer.Option(help="intersection id, e.g. A")]
 DensityOpt = Annotated[float, typer.Option(help="veh/lane/hour (the trainer reports it as its Dₙ)")]
+ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="a model file (GlobalModel or EdgeModel message) to start from")]
 
 
-def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool):
+def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool, model_key: str):
     """The typer command of a per-intersection daemon (`ducf vehicle`, `ducf trainer`).
 
     `build(cfg, session, stop, intersection, density)` makes the daemon; everything else — options,
-    logging, config, validation, the session and exit codes — is the same for both.
+    logging, config, validation, the session and exit codes — is the same for both. ``--model FILE``
+    sets the config value `model_key` (the model file the daemon starts from).
     """
 
     def command(
         intersection: IntersectionOpt,
         density: DensityOpt,
+        model: ModelOpt = None,
         config: ConfigOpt = None,
         set_: SetOpt = None,
         connect: ConnectOpt = None,
@@ -335,6 +338,8 @@ def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool
         log_json: LogJsonOpt = False,
         log_level: LogLevelOpt = "INFO",
     ) -> None:
+        if model is not None:
+            set_ = [*(set_ or []), f"{model_key}={json.dumps(str(model))}"]
         serve(name, lambda cfg, s, stop: build(cfg, s, stop, intersection, density), config, set_, connect, stats,
               connect_timeout, log_json, log_level,
               check=lambda: check_intersection(intersection, density, allow_zero=allow_zero_density))

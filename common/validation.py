@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from common.messages import STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Threshold
+from common.messages import RESERVATION_HORIZON_S, STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Threshold
 
 FEATURES = 4  # per vehicle in the state: position (ego) or gap (neighbour), velocity, acceleration, last action
 MAX_COUNT = 2**40  # versions, steps and counters: far beyond any real run, far below float/int trouble
@@ -31,6 +31,7 @@ ROW_REASONS = ("state_out_of_range", "rule_action_out_of_range", "sim_time_out_o
 class Bounds:
     """Every limit a received value is held to, derived once from a config."""
 
+    state_features: str  # the state layout models must read (`state.features`)
     state_low: np.ndarray  # (24,)
     state_high: np.ndarray
     action_low: float
@@ -51,10 +52,14 @@ class Bounds:
         ego = [-(w.conflict_offset + w.v_max * w.dt), 0.0, w.a_min, w.a_min], [w.lane_length, w.v_max, w.a_max, w.a_max]
         neighbour = [-reach, 0.0, w.a_min, w.a_min], [max(reach, cfg.state.pad_gap), w.v_max, w.a_max, w.a_max]
         n = STATE_DIM // FEATURES - 1
-        low = np.array(ego[0] + neighbour[0] * n, dtype=np.float64) - _TOL
-        high = np.array(ego[1] + neighbour[1] * n, dtype=np.float64) + _TOL
+        low, high = ego[0] + neighbour[0] * n, ego[1] + neighbour[1] * n
+        if cfg.state.features == "reservation":  # the last block is the slot (cyber_lane.reservation_features)
+            horizon = RESERVATION_HORIZON_S
+            low[-FEATURES:], high[-FEATURES:] = [-w.lane_length, 0.0, 0.0, 0.0], [w.v_max * horizon, 2 * w.v_max, horizon, 1.0]
+        low = np.array(low, dtype=np.float64) - _TOL
+        high = np.array(high, dtype=np.float64) + _TOL
         reach_a = max(abs(w.a_min), abs(w.a_max))
-        return cls(low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
+        return cls(cfg.state.features, low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
                    lim.max_density, cfg.store.max_records, cfg.federation.local_steps, lim.max_weight_abs,
                    lim.max_deadline_s, w.v_max)
 
@@ -110,19 +115,28 @@ def clock_problem(b: Bounds, msg: Clock) -> str | None:
     return _counts_problem(msg.generated)
 
 
+def _features_problem(b: Bounds, msg) -> str | None:
+    """A model for another state layout would drive on numbers it was never trained on."""
+    return "other_state_features" if msg.state_features != b.state_features else None
+
+
 def edge_model_problem(b: Bounds, msg: EdgeModel, arrays: Mapping[str, np.ndarray]) -> str | None:
-    return _counts_problem(msg.version) or weights_problem(b, arrays)
+    return _features_problem(b, msg) or _counts_problem(msg.version, msg.global_version) or weights_problem(b, arrays)
 
 
 def round_start_problem(b: Bounds, msg: RoundStart, arrays: Mapping[str, np.ndarray], strategies: set[str]) -> str | None:
     if msg.strategy not in strategies:
         return "unknown_strategy"
+    if _features_problem(b, msg):
+        return "other_state_features"
     if msg.deadline_s > b.max_deadline_s:
         return "deadline_out_of_range"
     return _counts_problem(msg.round, msg.global_version) or weights_problem(b, arrays)
 
 
 def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.ndarray]) -> str | None:
+    if _features_problem(b, msg):
+        return "other_state_features"
     if msg.density > b.max_density:
         return "density_out_of_range"
     if msg.samples > b.max_samples:
@@ -135,7 +149,7 @@ def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.nd
 
 
 def global_model_problem(b: Bounds, msg: GlobalModel, arrays: Mapping[str, np.ndarray]) -> str | None:
-    return _counts_problem(msg.round, msg.version) or weights_problem(b, arrays)
+    return _features_problem(b, msg) or _counts_problem(msg.round, msg.version) or weights_problem(b, arrays)
 
 
 def edge_metrics_problem(b: Bounds, msg: EdgeMetrics) -> str | None:
@@ -146,3 +160,23 @@ def edge_metrics_problem(b: Bounds, msg: EdgeMetrics) -> str | None:
     if msg.sim_time > b.max_sim_time:
         return "sim_time_out_of_range"
     return _counts_problem(msg.episode, msg.vehicles, msg.generated, msg.bytes_sent, msg.model_version)
+
+
+def decode_model(rejects, payload: bytes, cls, kind: str, shapes: Mapping[str, tuple[int, ...]], problem):
+    """(message, weight arrays) of a model-carrying message that decodes, has the policy's shapes and passes
+    ``problem(msg, arrays)`` (a reason code or None); otherwise None, refused and counted on `rejects`."""
+    from common.codec import wire_to_arrays
+
+    msg = rejects.decode(payload, cls, kind)
+    if msg is None:
+        return None
+    try:
+        arrays = wire_to_arrays(msg.weights, shapes)
+    except ValueError as exc:  # CodecError: wrong names or shapes
+        rejects.refuse(kind, getattr(exc, "reason", "wrong_shape"), exc)
+        return None
+    reason = problem(msg, arrays)
+    if reason is not None:
+        rejects.refuse(kind, reason, f"{kind} {getattr(msg, 'round', getattr(msg, 'version', ''))}")
+        return None
+    return msg, arrays

@@ -182,7 +182,8 @@ class PoisonedTrainer:
             return
         self.answered.add((msg.run_id, msg.round))
         update = LocalUpdate(run_id=msg.run_id, round=msg.round, intersection=self.x, density=self.density, samples=1000,
-                             train_loss=0.01, steps=1, weights=weights_to_wire(poisoned_arrays(self.kind, wire_to_arrays(msg.weights))))
+                             train_loss=0.01, steps=1, weights=weights_to_wire(poisoned_arrays(self.kind, wire_to_arrays(msg.weights))),
+                             state_features=msg.state_features)
         self.session.put(keys.cloud_update(self.x), encode(update))
         log.info("poisoned_update round=%d kind=%s density=%g", msg.round, self.kind, self.density)
 

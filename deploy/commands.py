@@ -163,13 +163,16 @@ def eval_(
 ) -> None:
     """Evaluate a model file: collisions, velocity and discomfort per density and mode, on held-out seeds."""
     from common.codec import CodecError
-    from common.model_file import read_model_file
+    from common.model_file import read_model_message
     from deploy.launcher import EVAL_MODES, evaluate
 
     setup_logging(False, "WARNING")
     cfg = daemon_config(config, set_, None)
     try:
-        weights = read_model_file(model)
+        message = read_model_message(model)
+        weights = message.weights
+        # the file says which state its model reads: evaluate it on that one
+        cfg = cfg.model_copy(update={"state": cfg.state.model_copy(update={"features": message.state_features})})
     except OSError as exc:
         fail(f"cannot read --model {model}: {exc.strerror or exc}")
     except CodecError as exc:
@@ -235,8 +238,8 @@ def router(
         event(log, "router_stopped", signal=stop.signal)
 
 
-def _refusals(session, role: str, node: str, timeout_s: float) -> dict[str, int] | None:
-    """A live daemon's refusal counters (``kind:reason`` → count) from its stats queryable; None if it did not answer."""
+def _node_stats(session, role: str, node: str, timeout_s: float) -> dict | None:
+    """A live daemon's counters from its stats queryable; None if it did not answer (or answered nonsense)."""
     from common import keys
     from common.zenoh_session import get_latest
 
@@ -247,10 +250,25 @@ def _refusals(session, role: str, node: str, timeout_s: float) -> dict[str, int]
     if payload is None or len(payload) > 1 << 20:
         return None
     try:
-        rejected = json.loads(payload).get("rejected", {})
-        return {str(k): int(v) for k, v in rejected.items()}
-    except (ValueError, AttributeError, TypeError):
+        stats = json.loads(payload)
+        return stats if isinstance(stats, dict) else None
+    except ValueError:
         return None
+
+
+def _refusals(stats: dict | None) -> dict[str, int] | None:
+    """``kind:reason`` → count from a daemon's stats; None if there are none to read."""
+    try:
+        return {str(k): int(v) for k, v in stats.get("rejected", {}).items()}
+    except (AttributeError, TypeError, ValueError):
+        return None
+
+
+def _driving(stats: dict | None) -> dict:
+    """Which model a vehicle drives (or a trainer holds): global version, source and mode, where reported."""
+    if not isinstance(stats, dict):
+        return {}
+    return {k: stats[k] for k in ("global_version", "model_source", "mode") if isinstance(stats.get(k), (int, str))}
 
 
 def status(
@@ -293,7 +311,11 @@ def status(
                     row["round"] = getattr(msg, "round", None)
                 except ValueError:
                     pass
-            row["refused"] = _refusals(session, role, node, min(timeout, 1.0))
+            stats = _node_stats(session, role, node, min(timeout, 1.0))
+            if role == keys.ROLE_VI and isinstance(stats, dict) and isinstance(stats.get("model_version"), int):
+                row["model_version"] = stats["model_version"]
+            row.update(_driving(stats))
+            row["refused"] = _refusals(stats)
             rows.append(row)
     if as_json:
         typer.echo(json.dumps(rows))
@@ -301,7 +323,8 @@ def status(
         for r in rows:
             refused = r["refused"]
             top = ", ".join(f"{k}={v}" for k, v in sorted(refused.items(), key=lambda kv: -kv[1])[:3]) if refused else ""
-            typer.echo(f"{r['role']:<11} {r['id']:<8} model_version={r['model_version']} round={r['round']} "
+            driving = "".join(f" {k}={r[k]}" for k in ("global_version", "model_source", "mode") if k in r)
+            typer.echo(f"{r['role']:<11} {r['id']:<8} model_version={r['model_version']} round={r['round']}{driving} "
                        f"refused={sum(refused.values()) if refused is not None else '?'}" + (f" ({top})" if top else ""))
         if not rows:
             typer.echo("no live DUCF nodes")

@@ -16,5 +16,5 @@ def _build(cfg, session, stop, intersection: str, density: float):
 
 trainer = intersection_daemon(
     "trainer", "Store an intersection's experience, imitate the rule, and take part in federated rounds.", _build,
-    allow_zero_density=False,
+    allow_zero_density=False, model_key="learning.init_model_file",
 )

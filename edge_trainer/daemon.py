@@ -30,11 +30,12 @@ import zenoh
 from common import keys
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.config import STRATEGY_NAMES, DUCFConfig
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSION, STATE_DIM, Clock, EdgeModel,
-                             ExperienceBatch, LocalUpdate, RoundStart, Threshold)
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
+                             ExperienceBatch, GlobalModel, LocalUpdate, RoundStart, Threshold)
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
-from common.validation import ROW_REASONS, Bounds, clock_problem, experience_record_problems, round_start_problem
+from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
+                               global_model_problem, round_start_problem)
 from common.zenoh_session import get_latest
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
@@ -53,14 +54,18 @@ class EdgeTrainer:
             raise ValueError(f"density must be > 0, got {density}")
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.bounds = Bounds.from_config(cfg)
+        self.shapes = expected_shapes(cfg.learning.hidden)
         self._experience_prefix = keys.experience_prefix(self.x)
         self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records, self.bounds)
         self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
         meta = self.store.get_meta
         count_ok = lambda v: type(v) is int and 0 <= v <= 2**40  # noqa: E731
         self.trainer.step = meta("train_steps", 0, count_ok)
+        if cfg.learning.init_model_file and self.trainer.step == 0:  # a fresh trainer: start from the file
+            self.start_from_file(cfg.learning.init_model_file)
         self.covered = float(meta("covered_sim_time", 0.0, lambda v: type(v) in (int, float) and 0 <= v <= self.bounds.max_sim_time))
         self.version = meta("model_version", 0, count_ok)
+        self.global_version = meta("global_version", 0, count_ok)  # of the global model our weights start from
         self.last_round = meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= 2**40)
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
@@ -72,6 +77,9 @@ class EdgeTrainer:
         self.clock_run: str | None = None  # run id of the vehicle interactor whose clock we follow
         self.vehicle_counts = {"generated": 0, "uploaded": 0}
         self.pending_round: RoundStart | None = None
+        self.pending_global: tuple[GlobalModel, dict] | None = None
+        self._features = cfg.state.features
+        self._wire_version = EXPERIENCE_WIRE_VERSIONS[cfg.state.features]
         self.round: RoundStart | None = None
         self.round_steps = 0
         self.round_losses: list[float] = []
@@ -88,6 +96,12 @@ class EdgeTrainer:
         self._run_lookup_due = True  # ask the aggregator which run it is in: at start and when it (re)appears
         self._last_lookup = -RUN_LOOKUP_EVERY_S
 
+    def start_from_file(self, path: str) -> None:
+        from common.model_file import load_checked
+
+        self.trainer.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
+        event(log, "model_loaded", path=str(path))
+
     # ------------------------------------------------------------------ wire inputs (Zenoh threads)
     def on_experience(self, sample: zenoh.Sample) -> None:
         """One vehicle's experience record on its own key; its values are checked when the inbox is drained.
@@ -98,9 +112,9 @@ class EdgeTrainer:
         vid = key[len(self._experience_prefix):-len(_EXPERIENCE_LEAF)]
         if not (key.startswith(self._experience_prefix) and key.endswith(_EXPERIENCE_LEAF) and keys.is_id(vid)):
             return self.rejects.refuse("experience", "key_mismatch", key)
-        if not (len(payload) == _RECORD_SIZE and payload[0] == EXPERIENCE_MARKER and payload[1] == EXPERIENCE_WIRE_VERSION):
+        if not (len(payload) == _RECORD_SIZE and payload[0] == EXPERIENCE_MARKER and payload[1] == self._wire_version):
             try:
-                decode_experiences(payload)
+                decode_experiences(payload, self._features)
                 reason, detail = "wire_form", "more than one record on a vehicle key"
             except CodecError as exc:
                 reason, detail = exc.reason, exc
@@ -115,7 +129,7 @@ class EdgeTrainer:
         if msg.intersection != self.x:
             return self.rejects.refuse("experience_batch", "wrong_intersection", msg.intersection)
         try:
-            decode_experiences(msg.records)
+            decode_experiences(msg.records, self._features)
         except CodecError as exc:
             return self.rejects.refuse("experience_batch", exc.reason, exc)
         self.enqueue(list(msg.vehicle_ids), msg.records, len(payload))
@@ -157,14 +171,11 @@ class EdgeTrainer:
         took part in. A pushed round of another run is refused and makes us ask the aggregator; its
         reply is the one way to join a run (a fresh aggregator's, or one that went on while we were down).
         """
-        msg = self.rejects.decode(payload, RoundStart, "round_start")
-        if msg is None:
+        got = decode_model(self.rejects, payload, RoundStart, "round_start", self.shapes,
+                           lambda m, a: round_start_problem(self.bounds, m, a, STRATEGY_NAMES))
+        if got is None:
             return
-        try:
-            arrays = wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden))
-        except ValueError as exc:  # CodecError: a wrong-shaped global model
-            return self.rejects.refuse("round_start", getattr(exc, "reason", "wrong_shape"), exc)
-        problem = round_start_problem(self.bounds, msg, arrays, STRATEGY_NAMES)
+        msg, problem = got[0], None
         if problem is None and not looked_up and msg.run_id != self.run_id:
             self._run_lookup_due = True
             if self.run_id is None:
@@ -190,6 +201,37 @@ class EdgeTrainer:
         if problem is not None:
             self.rejects.refuse("round_start", problem, f"round={msg.round}")
 
+    def on_global(self, payload: bytes) -> None:
+        """A round's global model: adopted, once we are idle, if it is of our run and newer than ours (the
+        last round's reaches the vehicles this way; the others also start the next round)."""
+        got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
+                           lambda m, a: global_model_problem(self.bounds, m, a))
+        if got is None:
+            return
+        (msg, arrays), problem = got, None
+        with self._lock:
+            if problem is None and msg.run_id != self.run_id:
+                problem = "other_run"
+            elif problem is None and not msg.round <= self.last_round + self.cfg.limits.max_round_step:
+                problem = "round_out_of_step"
+            if problem is None and msg.version > self.global_version:
+                self.pending_global = (msg, arrays)
+        if problem is not None:
+            self.rejects.refuse("global_model", problem, f"round={msg.round} version={msg.version}")
+
+    def maybe_adopt_global(self) -> None:
+        with self._lock:
+            if self.round is not None or self.pending_global is None:
+                return  # a round in progress trains from its own start; the newest global comes with the next
+            (msg, arrays), self.pending_global = self.pending_global, None
+            if msg.version <= self.global_version:
+                return
+        self.trainer.load_arrays(arrays)
+        self.global_version = msg.version
+        event(log, "global_adopted", round=msg.round, global_version=msg.version)
+        self.publish_model()
+        self.persist()
+
     def on_aggregator_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._run_lookup_due = True
@@ -209,6 +251,7 @@ class EdgeTrainer:
             s.declare_subscriber(keys.experience_batch(x), self.on_experience_batch),
             s.declare_subscriber(keys.edge_clock(x), self.on_clock),
             s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
+            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload.to_bytes())),
             s.declare_queryable(keys.edge_model(x), self.on_model_query),
             s.declare_queryable(keys.edge_threshold(x), self.on_threshold_query),
             s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive, history=True),
@@ -217,6 +260,10 @@ class EdgeTrainer:
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
               train_steps=self.trainer.step, last_round=self.last_round)
         self.look_up_run(timeout_s=1.0)
+        payload = get_latest(s, keys.cloud_model(), timeout_s=1.0)  # a restart picks up the newest global model
+        if payload is not None:
+            self.on_global(payload)
+            self.maybe_adopt_global()
         self.publish_model()
         self.publish_threshold()
         try:
@@ -225,6 +272,7 @@ class EdgeTrainer:
                 self.drain_inbox()
                 self.look_up_run()
                 self.maybe_start_round()
+                self.maybe_adopt_global()
                 if self.train_chunk():
                     idle = 0
                     continue
@@ -276,10 +324,11 @@ class EdgeTrainer:
             msg, self.pending_round = self.pending_round, None
         if msg is None:
             return
-        self.trainer.load_arrays(wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden)))  # checked on receipt
+        self.trainer.load_arrays(wire_to_arrays(msg.weights, self.shapes))  # checked on receipt
         if self.round is not None:
             event(log, "round_abandoned", logging.WARNING, round=self.round.round, steps=self.round_steps)
         self.round, self.round_steps, self.round_losses = msg, 0, []
+        self.global_version = msg.global_version
         event(log, "round_started", round=msg.round, global_version=msg.global_version, stored=len(self.store))
         self.publish_model()
 
@@ -327,6 +376,7 @@ class EdgeTrainer:
             samples=len(self.store),
             train_loss=train_loss,
             steps=self.round_steps,
+            state_features=self._features,
         )
         payload = encode(msg)
         self.session.put(keys.cloud_update(self.x), payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -342,7 +392,8 @@ class EdgeTrainer:
         return weights_to_wire(self.trainer.arrays())
 
     def _model_message(self) -> bytes:
-        return encode(EdgeModel(intersection=self.x, version=self.version, weights=self._weights()))
+        return encode(EdgeModel(intersection=self.x, version=self.version, global_version=self.global_version,
+                                weights=self._weights(), state_features=self._features))
 
     def publish_model(self) -> None:
         self.version += 1
@@ -363,7 +414,8 @@ class EdgeTrainer:
 
     def persist(self) -> None:
         self.store.set_meta_many({"train_steps": self.trainer.step, "covered_sim_time": self.covered,
-                                  "model_version": self.version, "last_round": self.last_round, "run_id": self.run_id})
+                                  "model_version": self.version, "global_version": self.global_version,
+                                  "last_round": self.last_round, "run_id": self.run_id})
 
     def stats(self) -> dict:
         return {
@@ -376,6 +428,7 @@ class EdgeTrainer:
             "train_steps": self.trainer.step,
             "forfeited_steps": self.forfeited_steps,
             "model_version": self.version,
+            "global_version": self.global_version,
             "last_round": self.last_round,
             "updates": list(self.updates_sent),
             "vehicle_counts": self.vehicle_counts,

@@ -12,5 +12,5 @@ def _build(cfg, session, stop, intersection: str, density: float):
 
 
 vehicle = intersection_daemon(
-    "vehicle", "Simulate one intersection; every vehicle uploads its experience to the edge trainer.", _build, allow_zero_density=True
+    "vehicle", "Simulate one intersection; every vehicle uploads its experience to the edge trainer.", _build, allow_zero_density=True, model_key="vehicle.model_file"
 )

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.messages import RESERVATION_HORIZON_S
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SOURCE_CP_SIGN
 
@@ -134,6 +135,28 @@ def cyber_lane_state(
         state[:, 1:, j] = view.pick(field, idx)
     state[:, 1:][~found] = (pad_gap, 0.0, 0.0, 0.0)
     return state.reshape(n, FEATURES_PER_VEHICLE * (1 + n_neighbors))
+
+
+
+
+def reservation_features(plan_time: np.ndarray, position: np.ndarray, now: float, offset: float, v_max: float) -> np.ndarray:
+    """The ego's slot reservation as one 4-value block, (N, 4) float32: [slack = v_max·R − D (m), the mean
+    speed D/R the slot asks for (m/s), R (s), 1 if it holds a slot ahead], with D its distance to its first
+    conflict point and R = plan_time − now; zeros once the slot is passed or with none (the paper rule).
+
+    The `default` expert tracks exactly this slot; the paper's state cannot see it, so a network imitating
+    the expert from the paper's state must guess who goes first at a conflict (shared/notes)."""
+    distance = position - offset
+    remaining = plan_time - now
+    holds = np.isfinite(remaining) & (distance > 0) & (remaining > 0)
+    r = np.where(holds, np.minimum(remaining, RESERVATION_HORIZON_S), 1.0)
+    d = np.where(holds, distance, 0.0)
+    out = np.zeros((plan_time.shape[0], FEATURES_PER_VEHICLE), dtype=np.float32)
+    out[:, 0] = np.where(holds, v_max * r - d, 0.0)
+    out[:, 1] = np.where(holds, np.minimum(d / r, 2 * v_max), 0.0)
+    out[:, 2] = np.where(holds, r, 0.0)
+    out[:, 3] = holds
+    return out
 
 
 @dataclass

@@ -26,13 +26,16 @@ import numpy as np
 import zenoh
 
 from common import keys
-from common.codec import RejectCounter, encode, wire_to_arrays
+from common.codec import RejectCounter, encode
 from common.config import DUCFConfig
-from common.messages import EXPERIENCE_RECORD, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, Threshold, experience_records
+from common.messages import (EXPERIENCE_RECORD, STATE_DIM, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, GlobalModel, Threshold,
+                             experience_records)
+from common.model_file import global_version_of, load_checked
 from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
-from common.validation import Bounds, edge_model_problem, threshold_problem
+from common.validation import Bounds, decode_model, edge_model_problem, global_model_problem, threshold_problem
 from common.zenoh_session import get_latest
+from vehicle_interactor.selection import LastUploads, adaptive_keep, novelty, select_for_upload
 from vehicle_interactor.world import World
 
 log = logging.getLogger("ducf.vehicle")
@@ -70,22 +73,23 @@ class UploadCounters:
         return {v: {**r, "discarded": r["generated"] - r["uploaded"]} for v, r in self.vehicles.items()}
 
 
-def select_for_upload(losses: np.ndarray | None, threshold: float | None) -> np.ndarray | None:
-    """Loss-aware selection (Section IV): upload where loss > Th; None means upload everything."""
-    if losses is None or threshold is None:
-        return None
-    return losses > threshold
-
-
 class VehicleInteractor:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log)
         self.bounds = Bounds.from_config(cfg)
+        self.shapes = expected_shapes(cfg.learning.hidden)
         self.run_id = secrets.token_hex(8)  # new each start: tells the trainer our clock restarted
         self.counters = UploadCounters(cfg.limits.max_tracked_vehicles)
         self.policy: NumpyPolicy | None = None
-        self.model_version = 0
+        self.model_version = 0  # of the newest edge model taken (0: none yet)
+        self.global_version = 0  # the global model we drive, or the one our edge model descends from
+        self.model_source: str | None = None  # "edge", "global" or "file": where the model we drive came from
+        self.trainer_alive = False
+        self._global_lookup_due = True
+        self._last_global_lookup = -1e9
+        self.shield_totals = [0, 0, 0]  # mode dagger: model-driven vehicle steps, vehicle steps, shield take-overs
+        self.last_uploads = LastUploads(STATE_DIM)  # adaptive selection: what each vehicle of the episode last sent
         self.threshold: float | None = None
         self.trained_sim_time = 0.0
         self.trainer_seen = False
@@ -94,32 +98,79 @@ class VehicleInteractor:
         self.step_count = 0
         self.episodes_done: deque[dict] = deque(maxlen=KEEP_RECORDS)  # the newest episodes' metrics (stats)
         self._lock = threading.Lock()
+        if cfg.vehicle.model_file:
+            self.load_model_file(cfg.vehicle.model_file)
 
-    # ------------------------------------------------------------------ inputs from the trainer
+    def load_model_file(self, path: str) -> None:
+        """Start from a model file; ValueError (exit 2) when it is unreadable, invalid or for another state layout."""
+        msg, arrays = load_checked(path, self.bounds, self.cfg.learning.hidden)
+        self.policy, self.global_version, self.model_source = NumpyPolicy(arrays, self.cfg.learning.hidden), global_version_of(msg), "file"
+        event(log, "model_loaded", path=str(path), global_version=self.global_version)
+
+    # ------------------------------------------------------------------ inputs from the trainer and the cloud
     def on_model(self, payload) -> None:
-        msg = self.rejects.decode(payload, EdgeModel, "edge_model")
-        if msg is None:
+        got = decode_model(self.rejects, payload, EdgeModel, "edge_model", self.shapes,
+                           lambda m, a: "wrong_intersection" if m.intersection != self.x else edge_model_problem(self.bounds, m, a))
+        if got is None:
             return
-        if msg.intersection != self.x:
-            return self.rejects.refuse("edge_model", "wrong_intersection", msg.intersection)
-        try:
-            arrays = wire_to_arrays(msg.weights, expected_shapes(self.cfg.learning.hidden))
-        except ValueError as exc:  # CodecError: wrong names or shapes; keep the current model
-            return self.rejects.refuse("edge_model", getattr(exc, "reason", "wrong_shape"), exc)
-        problem = edge_model_problem(self.bounds, msg, arrays)
-        if problem is not None:
-            return self.rejects.refuse("edge_model", problem, f"version={msg.version}")
+        msg, arrays = got
+        problem = None
         policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
         with self._lock:
             # the first model may have any version (we may have restarted); later ones move on in bounded steps,
             # so a forged huge version cannot pin us to it
-            if self.policy is not None and msg.version > self.model_version + self.cfg.limits.max_version_step:
+            step = self.cfg.limits.max_version_step
+            if self.model_source == "edge" and msg.version > self.model_version + step:
                 problem = "version_out_of_step"
-            elif msg.version >= self.model_version:
-                self.policy, self.model_version = policy, msg.version
+            elif self.model_source is not None and msg.global_version > self.global_version + step:
+                problem = "version_out_of_step"
+            elif msg.global_version < self.global_version:
+                problem = "older_global"  # we drive a newer global model than this one starts from
+            elif msg.version >= self.model_version or self.model_source != "edge":
+                self.policy, self.model_version, self.global_version = policy, msg.version, msg.global_version
+                self.model_source = "edge"
         if problem is not None:
             return self.rejects.refuse("edge_model", problem, f"version={msg.version} have={self.model_version}")
-        event(log, "model_received", version=msg.version)
+        event(log, "model_received", version=msg.version, global_version=msg.global_version)
+
+    def on_global(self, payload) -> None:
+        """The cloud's global model: driven only while no trainer of ours is alive (a deployment, or a trainer
+        down); with a trainer up, the trainer adopts it and passes it on as its edge model."""
+        if self.trainer_alive:
+            return
+        got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
+                           lambda m, a: global_model_problem(self.bounds, m, a))
+        if got is None:
+            return
+        msg, arrays = got
+        problem = None
+        taken = False
+        with self._lock:
+            if problem is None and self.model_source is not None and msg.version > self.global_version + self.cfg.limits.max_version_step:
+                problem = "version_out_of_step"
+            if problem is None and (msg.version > self.global_version or self.policy is None):
+                self.policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
+                self.global_version, self.model_source, taken = msg.version, "global", True
+        if problem is not None:
+            return self.rejects.refuse("global_model", problem, f"version={msg.version} have={self.global_version}")
+        if taken:
+            event(log, "global_model_received", round=msg.round, global_version=msg.version)
+
+    def on_trainer_alive(self, sample: zenoh.Sample) -> None:
+        self.trainer_alive = sample.kind == zenoh.SampleKind.PUT
+        if not self.trainer_alive:
+            self._global_lookup_due = True
+
+    def look_up_global(self) -> None:
+        """With no trainer alive, ask the aggregator for its newest global model (at most every 2 s)."""
+        now = time.monotonic()
+        if self.trainer_alive or not self._global_lookup_due or now - self._last_global_lookup < 2.0:
+            return
+        self._last_global_lookup = now
+        payload = get_latest(self.session, keys.cloud_model(), timeout_s=0.5)
+        if payload is not None:
+            self._global_lookup_due = False
+            self.on_global(payload)
 
     def on_threshold(self, payload) -> None:
         msg = self.rejects.decode(payload, Threshold, "threshold")
@@ -143,13 +194,17 @@ class VehicleInteractor:
         subs = [
             s.declare_subscriber(keys.edge_model(x), lambda smp: self.on_model(smp.payload.to_bytes())),
             s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload.to_bytes())),
+            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload.to_bytes())),
+            s.liveliness().declare_subscriber(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive, history=True),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:
                 handle(payload)
-        event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version, run_id=self.run_id)
+        self.look_up_global()
+        event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version,
+              global_version=self.global_version, model_source=self.model_source, learn=self.cfg.vehicle.learn, run_id=self.run_id)
         vc = self.cfg.vehicle
         try:
             if not self.wait_for_trainer():
@@ -166,17 +221,21 @@ class VehicleInteractor:
     def run_episode(self, episode: int) -> None:
         vc, dt = self.cfg.vehicle, self.cfg.world.dt
         world = World(self.cfg, [self.density], seed=[vc.seed * 100_003 + episode], engine=vc.engine)
+        self.last_uploads.clear()  # vehicle ids are the episode's
         start = time.monotonic()
         steps = int(round(self.cfg.episode_seconds / dt))
         for i in range(steps):
             if not self.wait_for_trainer():
                 event(log, "episode_cut", episode=episode, sim_time=round(world.time, 2))
                 return  # a cut-short episode has no comparable metrics
+            if i % 20 == 0:
+                self.look_up_global()
             with self._lock:
                 policy, version, threshold = self.policy, self.model_version, self.threshold
+                share = min(1.0, self.global_version / self.cfg.learning.dagger_rounds)
             # a model mode drives by the rule until the first model has arrived
             mode = vc.mode if policy is not None else "rule"
-            exp = world.step(mode, policy if mode != "rule" else None, want_experience=True)
+            exp = world.step(mode, policy if mode != "rule" else None, want_experience=vc.learn, model_share=share)
             if exp is not None and exp.state.shape[0]:
                 self.upload(exp, episode, policy, version, threshold)
             self.sim_clock += dt
@@ -187,6 +246,7 @@ class VehicleInteractor:
                 lag = start + (i + 1) * dt - time.monotonic()
                 if lag > 0:
                     self.stop.wait(lag)
+        self.shield_totals = [a + b for a, b in zip(self.shield_totals, world.shield_stats)]
         self.publish_clock()
         self.publish_metrics(episode, world)
 
@@ -200,7 +260,7 @@ class VehicleInteractor:
         of it; False when stopping. max_lead_s = 0 runs free (and uploads even with no trainer listening)."""
         self.resume_clock()
         lead = self.cfg.learning.max_lead_s
-        if lead <= 0:
+        if lead <= 0 or not self.cfg.vehicle.learn:
             return not self.stop
         waited = 0
         # before the first threshold our trainer may not be subscribed yet: what we sent would be lost
@@ -233,13 +293,19 @@ class VehicleInteractor:
         chosen = select_for_upload(losses, threshold)
         vids = [f"e{episode}v{v}" for v in exp.vehicle_id]
         keep = np.ones(len(vids), dtype=bool) if chosen is None else chosen
+        lc = self.cfg.learning
+        if lc.selection == "adaptive":
+            seen, last_states, last_actions = self.last_uploads.lookup(exp.vehicle_id)
+            change = novelty(exp.state, exp.rule_action, last_states, last_actions)
+            keep &= adaptive_keep(change, seen, losses, lc.novelty_min_change, lc.novelty_high_loss)
+            self.last_uploads.remember(exp.vehicle_id[keep], exp.state[keep], exp.rule_action[keep])
         for vid, k in zip(vids, keep):
             if not k:
                 self.counters.add(vid, generated=1)
         if not keep.any():
             return
         records = experience_records(exp.state[keep], exp.rule_action[keep], None if losses is None else losses[keep],
-                                     self.sim_clock, version)
+                                     self.sim_clock, version, self.cfg.state.features)
         sent = [v for v, k in zip(vids, keep) if k]
         block = zenoh.CongestionControl.BLOCK
         if self.cfg.vehicle.batched:
@@ -262,6 +328,7 @@ class VehicleInteractor:
             episode=episode,
             sim_time=self.sim_clock,
             model_version=self.model_version,
+            global_version=self.global_version,
             **{k: m[k] for k in ("vehicles", "collided", "collision_ratio", "mean_velocity", "discomfort_sum", "discomfort_per_step", "waiting")},
             **totals,
         )
@@ -277,6 +344,10 @@ class VehicleInteractor:
             "density": self.density,
             "sim_clock": self.sim_clock,
             "model_version": self.model_version,
+            "global_version": self.global_version,
+            "model_source": self.model_source,
+            "mode": self.cfg.vehicle.mode,
+            "shield": dict(zip(("model_driven_steps", "vehicle_steps", "take_overs"), self.shield_totals)),
             **self.counters.totals(),
             "per_vehicle": self.counters.per_vehicle(),
             "episodes": list(self.episodes_done),

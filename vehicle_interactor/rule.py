@@ -23,7 +23,7 @@ from vehicle_interactor.cyber_lane import CyberLane, FrontBack, cyber_lane, near
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import FIRST_CROSS, SECOND_CROSS
 
-MODES = ("rule", "model", "model+rule")
+MODES = ("rule", "model", "model+rule", "dagger")
 
 
 # ----------------------------------------------------------------------------- paper variant
@@ -80,21 +80,22 @@ def paper_action(
 
 
 # ----------------------------------------------------------------------------- default variant
-def earliest_arrival(distance: float, v: float, a: float, v_max: float) -> float:
-    """Time to cover `distance` from speed v accelerating at a up to v_max."""
+def earliest_arrival(distance, v, a: float, v_max: float):
+    """Time to cover `distance` from speed v accelerating at a up to v_max (vectorized over distance, v)."""
+    distance, v = np.asarray(distance, dtype=float), np.asarray(v, dtype=float)
     d_acc = (v_max**2 - v**2) / (2 * a)
-    if d_acc >= distance:
-        return (-v + np.sqrt(v * v + 2 * a * distance)) / a
-    return (v_max - v) / a + (distance - d_acc) / v_max
+    with np.errstate(invalid="ignore"):
+        while_accelerating = (-v + np.sqrt(np.maximum(v * v + 2 * a * distance, 0.0))) / a
+    return np.where(d_acc >= distance, while_accelerating, (v_max - v) / a + (distance - d_acc) / v_max)
 
 
-def latest_arrival(distance: float, v: float, a: float, v_min: float, v_max: float) -> float:
-    """Latest arrival at v_max: slow to v_min, cruise, accelerate to v_max just in time."""
+def latest_arrival(distance, v, a: float, v_min: float, v_max: float):
+    """Latest arrival at v_max: slow to v_min, cruise, accelerate to v_max just in time (vectorized)."""
+    distance, v = np.asarray(distance, dtype=float), np.asarray(v, dtype=float)
     d_dec = (v**2 - v_min**2) / (2 * a)
     d_acc = (v_max**2 - v_min**2) / (2 * a)
-    if d_dec + d_acc > distance:
-        return earliest_arrival(distance, v, a, v_max)
-    return (v - v_min) / a + (v_max - v_min) / a + (distance - d_dec - d_acc) / v_min
+    cruising = (v - v_min) / a + (v_max - v_min) / a + (distance - d_dec - d_acc) / v_min
+    return np.where(d_dec + d_acc > distance, earliest_arrival(distance, v, a, v_max), cruising)
 
 
 def reserved_times(fleet: Fleet, batch: np.ndarray, lanes: np.ndarray, world: WorldParams) -> tuple[np.ndarray, np.ndarray]:
@@ -134,21 +135,25 @@ def plan_slots(
     return time, time <= latest
 
 
-def same_lane_bound(fleet: Fleet, world: WorldParams, rule: RuleParams, view: CyberLane) -> np.ndarray:
-    """Upper bound on acceleration behind the same-lane leader (IDM's interaction term); +inf if none.
-
-    The leader is the nearest vehicle ahead among the cyber lane's own-lane candidates (its first K).
-    """
-    d_front, v_front = nearest_ahead(view, slice(0, fleet.capacity))
-    v = fleet.velocity[view.egos]
+def idm_bound(d_front: np.ndarray, v: np.ndarray, v_front: np.ndarray, world: WorldParams, rule: RuleParams) -> np.ndarray:
+    """Upper bound on acceleration behind a leader d_front ahead (IDM's interaction term); +inf with none."""
     s = np.maximum(d_front - world.vehicle_length, 0.1)
     with np.errstate(invalid="ignore"):
         s_star = rule.follow_min_gap + np.maximum(
             0.0, v * rule.follow_time_gap + v * (v - v_front) / (2 * np.sqrt(world.a_max * -world.a_min))
         )
         bound = world.a_max * (1 - (s_star / s) ** 2)
+    return np.where(np.isfinite(d_front), bound, np.inf)
+
+
+def same_lane_bound(fleet: Fleet, world: WorldParams, rule: RuleParams, view: CyberLane) -> np.ndarray:
+    """:func:`idm_bound` behind the same-lane leader, for every slot; +inf if none.
+
+    The leader is the nearest vehicle ahead among the cyber lane's own-lane candidates (its first K).
+    """
+    d_front, v_front = nearest_ahead(view, slice(0, fleet.capacity))
     out = np.full(fleet.position.shape, np.inf)
-    out[view.egos] = np.where(np.isfinite(d_front), bound, np.inf)
+    out[view.egos] = idm_bound(d_front, fleet.velocity[view.egos], v_front, world, rule)
     return out
 
 
@@ -190,11 +195,57 @@ def rule_action(
 
 
 def mix_actions(mode: str, rule_action_: np.ndarray | None, model_action: np.ndarray | None, epsilon: float) -> np.ndarray:
-    """The executed action of each driving mode; ``model+rule`` is Eq. (weighted_operation)."""
+    """The executed action of each driving mode; ``model+rule`` is Eq. (weighted_operation). ``dagger``
+    executes the model's action here; :func:`dagger_actions` then hands vehicles back to the rule."""
     if mode == "rule":
         return rule_action_
-    if mode == "model":
+    if mode in ("model", "dagger"):
         return model_action
     if mode == "model+rule":
         return epsilon * model_action + (1 - epsilon) * rule_action_
     raise ValueError(f"unknown driving mode {mode!r}; expected one of {', '.join(MODES)}")
+
+
+# ----------------------------------------------------------------------------- learning from visited states
+def model_driven(vehicle_id: np.ndarray, share: float) -> np.ndarray:
+    """Which vehicles the model drives for their whole trip: a fixed pseudo-random `share` of vehicle ids
+    (the same vehicle stays with the same driver as the share grows), so trajectories are the model's own."""
+    fraction = (np.asarray(vehicle_id, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15) >> np.uint64(40)) / float(1 << 24)
+    return fraction < share
+
+
+def own_lane_leader(fleet: Fleet, egos: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to, and velocity of, each ego's nearest same-lane vehicle ahead; inf / 0 if none."""
+    b, lane, slot = egos
+    ego = fleet.position[b, lane, slot][:, None]
+    others = fleet.position[b, lane]
+    d = np.where(fleet.active[b, lane] & (others < ego), ego - others, np.inf)
+    i = np.argmin(d, axis=1) if d.size else np.zeros(0, dtype=int)
+    rows = np.arange(i.size)
+    return d[rows, i], np.where(np.isfinite(d[rows, i]), fleet.velocity[b, lane][rows, i], 0.0)
+
+
+def shield_breaks(a_model: np.ndarray, position: np.ndarray, velocity: np.ndarray, plan_time: np.ndarray, now: float,
+                  lead_gap: np.ndarray, lead_velocity: np.ndarray, world: WorldParams, rule: RuleParams) -> np.ndarray:
+    """Where the model's action would break the vehicle's reservation or headway (the safety fallback).
+
+    Headway: the action exceeds the IDM bound behind the same-lane leader. Reservation: one step under the
+    action, the vehicle could no longer reach its first conflict point within ``rule.shield_slot_tolerance``
+    of its slot at the plan's comfortable rate (too late even accelerating, or too early even slowing to v_min)."""
+    dt = world.dt
+    headway = a_model > idm_bound(lead_gap, velocity, lead_velocity, world, rule)
+    v1 = np.clip(velocity + a_model * dt, world.v_min, world.v_max)
+    distance = position - v1 * dt - world.conflict_offset
+    remaining = plan_time - (now + dt)
+    tracking = np.isfinite(plan_time) & (distance > 0)
+    d = np.where(tracking, distance, 1.0)
+    a = rule.comfort_accel  # the plan's own rate: the rule keeps full braking/acceleration in hand to recover
+    too_late = earliest_arrival(d, v1, a, world.v_max) > remaining + rule.shield_slot_tolerance
+    too_early = latest_arrival(d, v1, a, world.v_min, world.v_max) < remaining - rule.shield_slot_tolerance
+    return headway | (tracking & (too_late | too_early))
+
+
+def dagger_actions(a_model: np.ndarray, a_rule: np.ndarray, driven: np.ndarray, breaks: np.ndarray | None) -> np.ndarray:
+    """The executed action of mode ``dagger``: the model's where it drives and the shield lets it, else the rule's."""
+    use_model = driven if breaks is None else driven & ~breaks
+    return np.where(use_model, a_model, a_rule)

@@ -16,12 +16,13 @@ import numpy as np
 
 from common.config import DUCFConfig
 from vehicle_interactor.arrivals import ArrivalProcess
-from vehicle_interactor.cyber_lane import FrontBack, cyber_lane, cyber_lane_state
+from vehicle_interactor.cyber_lane import FEATURES_PER_VEHICLE, FrontBack, cyber_lane, cyber_lane_state, reservation_features
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import N_LANES
 from vehicle_interactor.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
 from vehicle_interactor.physics import colliding, kinematics, vehicle_xy
-from vehicle_interactor.rule import MODES, mix_actions, paper_action, plan_slots, rule_action
+from vehicle_interactor.rule import (MODES, dagger_actions, mix_actions, model_driven, own_lane_leader, paper_action,
+                                     plan_slots, rule_action, shield_breaks)
 
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
 NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other
@@ -88,6 +89,8 @@ class World:
         self.tally = Tally.zeros(b)
         self.step_index = 0
         self.vehicle_steps = 0
+        self.model_share = 1.0
+        self.shield_stats = [0, 0, 0]  # mode dagger: model-driven vehicle steps, all vehicle steps, shield take-overs
         self.trajectory: list[np.ndarray] | None = [] if record_trajectory else None
         self.vehicle_log: list[tuple] | None = [] if record_trajectory else None
 
@@ -101,13 +104,16 @@ class World:
         return self.step_index * self.world.dt
 
     # ------------------------------------------------------------------ one step
-    def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False) -> StepExperience | None:
+    def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False,
+             model_share: float = 1.0) -> StepExperience | None:
+        """One step of every intersection; mode ``dagger`` lets the model drive `model_share` of the vehicles."""
         if mode not in MODES:
             raise ValueError(f"unknown driving mode {mode!r}; expected one of {', '.join(MODES)}")
         if mode != "rule" and model is None:
             raise ValueError(f"mode {mode!r} needs a model")
         now = self.time
         self._admit_arrivals(now)
+        self.model_share = model_share
         if self.engine == "compiled":
             return self._step_compiled(now, mode, model, want_experience)
         self._enter_vehicles(now)
@@ -218,6 +224,7 @@ class World:
         experience = None
         if needs_state:
             flat_state = cyber_lane_state(fleet, w.conflict_offset, self.config.state.n_neighbors, self.config.state.pad_gap, view=view)
+            self._add_reservation(flat_state, fleet, view.egos, now)
             if model is not None and flat_state.shape[0]:
                 a_model = np.zeros(active.shape)
                 a_model[active] = np.asarray(model(flat_state), dtype=float).reshape(-1)
@@ -233,6 +240,9 @@ class World:
         if mode != "rule" and a_model is None:
             a_model = np.zeros(active.shape)
         action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
+        if mode == "dagger":
+            action = action.copy()
+            action[active] = self._dagger(fleet, np.nonzero(active), now, a_model[active], a_rule[active])
         position, velocity, acceleration, command = kinematics(fleet.position, fleet.velocity, action, w)
         jerk = jerk_squared(acceleration, fleet.acceleration, w.dt)
         for name, value in (
@@ -246,6 +256,26 @@ class World:
         fleet.steps += active
         self.vehicle_steps += int(active.sum())
         return experience
+
+    def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray) -> np.ndarray:
+        """Mode dagger's action per ego: the model's for its share of vehicles, unless the shield takes over."""
+        self.shield_stats[1] += a_model.size
+        driven = model_driven(fleet.vehicle_id[egos], self.model_share)
+        breaks = None
+        if self.config.learning.shield:
+            lead_gap, lead_v = own_lane_leader(fleet, egos)
+            breaks = shield_breaks(a_model, fleet.position[egos], fleet.velocity[egos], fleet.plan_time[egos], now,
+                                   lead_gap, lead_v, self.world, self.rule)
+            self.shield_stats[2] += int((driven & breaks).sum())
+        self.shield_stats[0] += int(driven.sum())
+        return dagger_actions(a_model, a_rule, driven, breaks)
+
+    def _add_reservation(self, state: np.ndarray, fleet: Fleet, egos, now: float) -> None:
+        """With ``state.features = "reservation"`` the last neighbour's block carries the ego's slot instead."""
+        if self.config.state.features == "reservation" and state.shape[0]:
+            b, lane, slot = egos
+            state[:, -FEATURES_PER_VEHICLE:] = reservation_features(
+                fleet.plan_time[b, lane, slot], fleet.position[b, lane, slot], now, self.world.conflict_offset, self.world.v_max)
 
     def _collide_and_exit(self, fleet: Fleet, now: float) -> None:
         w = self.world
@@ -275,6 +305,8 @@ class World:
         self.step_index += 1
         if not k:
             return None
+        if needs_state:
+            self._add_reservation(state, f, egos, now)
         if paper:
             a_rule = self._paper_action(egos, front_back)
         a_model = None
@@ -286,7 +318,10 @@ class World:
             experience = StepExperience(egos[0], vehicle_id, state, a_rule, a_model, now)
         if mode != "rule" and a_model is None:
             a_model = np.zeros(a_rule.shape)
-        action = np.ascontiguousarray(mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon), dtype=float)
+        action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
+        if mode == "dagger":
+            action = self._dagger(f, (egos[0], egos[1], egos[2]), now, a_model, a_rule)
+        action = np.ascontiguousarray(action, dtype=float)
         t, later = self.tally, self.time
         self.kernels.advance(
             f.active, f.position, f.velocity, f.acceleration, f.last_action, f.steps, f.jerk_sq_sum, f.collided,

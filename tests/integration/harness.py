@@ -60,3 +60,19 @@ def tls_sets(cert_dir: Path, cn: str) -> list[str]:
 def refused(stats: dict, kind: str) -> int:
     """Refusals of one message kind in a daemon's stats (its ``rejected`` counts are ``kind:reason``)."""
     return sum(n for label, n in stats.get("rejected", {}).items() if label.split(":", 1)[0] == kind)
+
+
+def one_intersection(tmp_path: Path, *sets: str):
+    """(Processes, endpoint) with a `ducf router`, the aggregator, trainer A and vehicle A started
+    on a free loopback port, FAST settings plus `sets`, stores and checkpoints under tmp_path."""
+    from common.zenoh_session import free_tcp_port
+    from deploy.launcher import Processes
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs = Processes(tmp_path, endpoint, [*FAST, *sets, f"store.path={tmp_path / 'store'}",
+                                           f"federation.checkpoint_dir={tmp_path / 'ckpt'}"], None)
+    procs.start("router", "router", "--listen", endpoint, daemon=False)
+    procs.start("aggregator", "aggregator")
+    procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1200")
+    procs.start("vehicle-A", "vehicle", "--intersection", "A", "--density", "1200")
+    return procs, endpoint

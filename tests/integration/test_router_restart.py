@@ -2,10 +2,8 @@
 
 import pytest
 
-from common.zenoh_session import free_tcp_port
-from deploy.launcher import Processes
 from deploy.watcher import TrafficWatcher
-from tests.integration.harness import FAST, log_events, wait_for
+from tests.integration.harness import log_events, one_intersection, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -14,17 +12,10 @@ def test_tiers_reconnect_after_the_router_comes_back(tmp_path):
     from common.config import ZenohParams
     from common.zenoh_session import open_session
 
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    sets = [*FAST, "federation.rounds=4", "federation.round_deadline_s=8", "federation.max_round_retries=10",
-            f"store.path={tmp_path / 'store'}", f"federation.checkpoint_dir={tmp_path / 'ckpt'}"]
-    procs = Processes(tmp_path, endpoint, sets, None)
+    procs, endpoint = one_intersection(tmp_path, "federation.rounds=4", "federation.round_deadline_s=8",
+                                       "federation.max_round_retries=10")
     watcher = TrafficWatcher()
     try:
-        procs.start("router", "router", "--listen", endpoint, daemon=False)
-        procs.start("aggregator", "aggregator")
-        procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1200")
-        procs.start("vehicle-A", "vehicle", "--intersection", "A", "--density", "1200")
         ca_log = tmp_path / "logs" / "aggregator.log"
         wait_for(lambda: len(log_events(ca_log, "round_aggregated")) >= 1, 120, "round 0")
 

@@ -12,16 +12,9 @@ from common.codec import CodecError, decode, decode_experiences, encode, weights
 from common.messages import Clock, LocalUpdate, RoundStart, experience_records
 from common.policy import initial_arrays
 from deploy.chaos import PoisonedTrainer, extreme_copy, garbage_copy
+from tests.unit.fakes import FakeSession
 
 RUN = "0123456789abcdef"
-
-
-class FakeSession:
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
-
-    def put(self, key, payload, **_kw) -> None:
-        self.puts.append((str(key), bytes(payload)))
 
 
 def test_extreme_copies_still_decode_and_garbage_does_not():

@@ -116,9 +116,20 @@ def test_experience_forms_are_versioned_and_refused_clearly():
     assert err.value.reason == "wire_form"
     with pytest.raises(CodecError, match="not a whole number of 118-byte records"):
         decode_experiences(good[:-1])
-    with pytest.raises(CodecError, match="marker/version") as err:
-        decode_experiences(good[:1] + b"\x02" + good[2:])
+    with pytest.raises(CodecError, match="version is not 1") as err:
+        decode_experiences(good[:1] + b"\x07" + good[2:])
     assert err.value.reason == "wire_version"
+    with pytest.raises(CodecError, match="marker is not 0xc1") as err:
+        decode_experiences(b"\x00" + good[1:])
+    assert err.value.reason == "wire_version"
+    # the state layout rides in the version byte: a trainer of the other layout refuses clearly
+    reservation = experience_records(np.zeros(24), [0.5], None, 1.0, 0, "reservation").tobytes()
+    with pytest.raises(CodecError, match="'reservation' layout, this trainer's are 'paper'") as err:
+        decode_experiences(reservation)
+    assert err.value.reason == "other_state_features"
+    assert len(decode_experiences(reservation, "reservation")) == 1
+    with pytest.raises(CodecError, match="'paper' layout"):
+        decode_experiences(good, "reservation")
     with pytest.raises(CodecError, match="not valid msgpack"):
         decode(good, Clock)  # and a msgpack receiver refuses the binary form
     assert len(decode_experiences(good * 3)) == 3

@@ -1,9 +1,11 @@
+import pytest
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
 from edge_trainer.trainer import eq13_threshold
-from vehicle_interactor.daemon import UploadCounters, select_for_upload
+from vehicle_interactor.daemon import UploadCounters
+from vehicle_interactor.selection import LastUploads, adaptive_keep, novelty, select_for_upload
 
 
 def test_without_model_or_threshold_everything_is_uploaded():
@@ -38,3 +40,33 @@ def test_per_vehicle_table_is_bounded_and_totals_stay_exact():
         c.add(f"v{i}", generated=2, uploaded=1, bytes_sent=10)
     assert list(c.per_vehicle()) == ["v7", "v8", "v9"]  # the newest vehicles
     assert c.totals() == {"generated": 20, "uploaded": 10, "discarded": 10, "bytes_sent": 100}
+
+
+def test_novelty_is_the_largest_scaled_change():
+    last = np.zeros((2, 24), np.float32)
+    now = last.copy()
+    now[0, 0] = 150.0 * 24 * 0.01  # the mean scaled state change of row 0 is 0.01
+    assert novelty(now, np.array([0.0, 0.3]), last, np.zeros(2)).tolist() == pytest.approx([0.01, 0.1])
+
+
+def test_adaptive_keeps_first_steps_changed_steps_and_badly_predicted_steps():
+    change = np.array([0.0, 0.0, 0.5, 0.0])
+    seen = np.array([False, True, True, True])
+    assert adaptive_keep(change, seen, None, 0.02, 0.05).tolist() == [True, False, True, False]
+    losses = np.array([0.0, 0.0, 0.0, 0.2])
+    assert adaptive_keep(change, seen, losses, 0.02, 0.05).tolist() == [True, False, True, True]
+
+
+@given(st.lists(st.integers(0, 50), min_size=1, max_size=200))
+def test_last_uploads_remembers_the_latest_per_vehicle(ids):
+    mem = LastUploads(24)
+    latest = {}
+    for step, v in enumerate(ids):
+        state = np.full((1, 24), step, np.float32)
+        mem.remember(np.array([v]), state, np.array([float(step)]))
+        latest[v] = step
+    seen, states, actions = mem.lookup(np.array(sorted(latest) + [999]))
+    assert seen.tolist() == [True] * len(latest) + [False]
+    assert actions[:-1].tolist() == [latest[v] for v in sorted(latest)] and (states[:-1, 3] == actions[:-1]).all()
+    mem.clear()
+    assert not mem.lookup(np.array(ids))[0].any()

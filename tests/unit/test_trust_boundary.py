@@ -26,6 +26,7 @@ from common.runtime import StopFlag
 from common.validation import Bounds, experience_row_problems
 from edge_trainer.daemon import EdgeTrainer
 from vehicle_interactor.daemon import VehicleInteractor
+from tests.unit.fakes import FakeSample, FakeSession
 
 RUN = "0123456789abcdef"
 EXTREME = st.one_of(
@@ -34,27 +35,6 @@ EXTREME = st.one_of(
 )
 COUNT = st.one_of(st.integers(min_value=-5, max_value=2**64 - 1), st.sampled_from([0, 1, 10**9]))
 SUITE = settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-
-
-class FakeSession:
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
-
-    def put(self, key, payload, **_kw) -> None:
-        self.puts.append((str(key), bytes(payload)))
-
-
-class FakePayload:
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-class FakeSample:
-    def __init__(self, key: str, data: bytes) -> None:
-        self.key_expr, self.payload = key, FakePayload(data)
 
 
 def config(tmp_path):

@@ -1,0 +1,26 @@
+"""Stand-ins for a Zenoh session and samples, so a daemon's callbacks run without a router."""
+
+from __future__ import annotations
+
+
+class FakeSession:
+    """Records every put as (key, payload)."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key, payload, **_kw) -> None:
+        self.puts.append((str(key), bytes(payload)))
+
+
+class FakePayload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class FakeSample:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, FakePayload(data)
