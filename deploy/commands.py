@@ -87,14 +87,19 @@ def print_summary(summary: dict, out: Path) -> None:
     console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 150)
     rounds = summary.get("rounds_completed", len(summary["rounds"]))
     t = Table(title=f"ducf up: {rounds} rounds, {summary['strategy']}, p={summary['discard_factor']}, {summary['wall_s']} s")
-    for col in ("intersection", "density", "generated", "uploaded", "saving", "stored", "loss first→last", "collided", "v_mean", "disc/step"):
+    for col in ("intersection", "density", "generated", "uploaded", "saving", "stored", "loss first→last", "collided", "v_mean", "disc/step",
+                "model-driven", "take-overs"):
         t.add_column(col, justify="right")
     for x, s in summary["intersections"].items():
         losses = s["train_loss"]
         last = s["driving"][-1] if s["driving"] else {}
+        shield = s.get("shield") or {}
+        driven = shield.get("model_driven_steps", 0)
         t.add_row(x, f"{s['density']:g}", str(s["generated"]), str(s["uploaded"]), f"{s['communication_saving']:.2%}", str(s["stored"]),
                   f"{losses[0][1]:.4f}→{losses[-1][1]:.4f}" if losses else "-", str(sum(r["collided"] for r in s["driving"])),
-                  f"{last.get('mean_velocity', 0):.2f}", f"{last.get('discomfort_per_step', 0):.2f}")
+                  f"{last.get('mean_velocity', 0):.2f}", f"{last.get('discomfort_per_step', 0):.2f}",
+                  f"{driven / shield['vehicle_steps']:.0%}" if shield.get("vehicle_steps") else "-",
+                  f"{shield.get('take_overs', 0) / driven:.1%}" if driven else "-")
     console.print(t)
     tiers = Table(title="tiers" + (f" (gave up: {summary['gave_up']})" if summary.get("gave_up") else ""))
     for col in ("tier", "restarts", "exits before", "final", "stats lost"):

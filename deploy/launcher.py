@@ -251,6 +251,8 @@ def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: l
         "stored": et.get("stored", 0),
         "train_steps": et.get("train_steps", 0),
         "bytes_sent_by_vehicles": vi.get("bytes_sent", 0),
+        "global_version": vi.get("global_version", 0),  # the global model the vehicles drove last
+        "shield": vi.get("shield", {}),  # mode dagger: model-driven vehicle steps, all vehicle steps, take-overs
     }
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from common.config import load_config
 from common.policy import FEATURE_SCALE, NumpyPolicy
-from common.runtime import event
+from common.runtime import event, setup_logging
 from deploy.launcher import evaluate
 
 log = logging.getLogger("ducf.experiments.policy_probe")
@@ -28,17 +28,18 @@ DENSITIES = [300.0, 900.0, 1500.0, 2100.0]
 
 
 def collect(cfg, seconds: float, seed: int, policy=None):
-    """(states, rule actions, per-intersection metrics, mean |model − rule| per 25 m travelled) of one run."""
+    """(states, rule actions, vehicle keys, per-intersection metrics, mean |model − rule| per 25 m travelled)."""
     from vehicle_interactor.world import World
 
     world = World(cfg, DENSITIES, seed=seed)
-    states, actions, errors, travelled = [], [], [], []
+    states, actions, vehicles, errors, travelled = [], [], [], [], []
     for _ in range(int(round(seconds / cfg.world.dt))):
         exp = world.step("model" if policy else "rule", policy, want_experience=True)
         if exp is None or not exp.state.shape[0]:
             continue
         states.append(exp.state)
         actions.append(exp.rule_action.astype(np.float32))
+        vehicles.append(exp.intersection.astype(np.int64) * 10**9 + exp.vehicle_id)
         if policy is not None:
             errors.append(np.abs(exp.model_action - exp.rule_action))
             travelled.append(cfg.world.lane_length - exp.state[:, 0])  # ego position counts down from the entry
@@ -46,24 +47,27 @@ def collect(cfg, seconds: float, seed: int, policy=None):
     if errors:
         err, dist = np.concatenate(errors), np.concatenate(travelled)
         growth = [float(err[(dist >= d) & (dist < d + 25)].mean()) for d in range(0, 175, 25)]
-    return np.concatenate(states), np.concatenate(actions), world.metrics(), growth
+    return np.concatenate(states), np.concatenate(actions), np.concatenate(vehicles), world.metrics(), growth
 
 
-def action_spread(states: np.ndarray, actions: np.ndarray, queries: int = 2000, seed: int = 0) -> dict:
-    """Median |Δ rule action| between a state and its nearest other state (scaled Euclidean distance)."""
+def action_spread(states: np.ndarray, actions: np.ndarray, vehicles: np.ndarray, queries: int = 2000, seed: int = 0) -> dict:
+    """How far the rule's action differs between a state and the nearest state of *another* vehicle
+    (scaled Euclidean distance): large differences between near-identical states are what no network of
+    the state can learn."""
     rng = np.random.default_rng(seed)
     x = states / FEATURE_SCALE
     pick = rng.choice(len(x), size=min(queries, len(x)), replace=False)
-    nearest_gap, spread = [], []
+    nearest, spread = [], []
     for i in pick:
         d = np.sqrt(((x - x[i]) ** 2).sum(axis=1))
-        d[i] = np.inf
+        d[vehicles == vehicles[i]] = np.inf
         j = int(np.argmin(d))
-        nearest_gap.append(d[j])
+        nearest.append(d[j])
         spread.append(abs(float(actions[j] - actions[i])))
-    close = np.asarray(nearest_gap) < np.median(nearest_gap)
-    return {"median_distance": float(np.median(nearest_gap)), "median_spread": float(np.median(spread)),
-            "p95_spread_close_pairs": float(np.quantile(np.asarray(spread)[close], 0.95))}
+    nearest, spread = np.asarray(nearest), np.asarray(spread)
+    close = nearest <= np.quantile(nearest, 0.25)
+    return {"median_distance": float(np.median(nearest)), "median_spread": float(np.median(spread[close])),
+            "p90_spread": float(np.quantile(spread[close], 0.9)), "share_over_1": float(np.mean(spread[close] > 1.0))}
 
 
 def fit(trainer, states, actions, epochs: int, rng) -> float:
@@ -87,15 +91,15 @@ def probe(features: str, seconds: float, eval_seconds: float, dagger_rounds: int
 
     torch.set_num_threads(1)
     cfg = load_config(None, {"state.features": features})
-    states, actions, _, _ = collect(cfg, seconds, seed=1)
-    out = {"features": features, "samples": int(len(states)), "spread": action_spread(states, actions)}
+    states, actions, vehicles, _, _ = collect(cfg, seconds, seed=1)
+    out = {"features": features, "samples": int(len(states)), "spread": action_spread(states, actions, vehicles)}
     trainer = ImitationTrainer(cfg.learning.model_copy(update={"total_steps": 10**6, "lr_final": cfg.learning.lr}), seed=0)
     rng = np.random.default_rng(0)
     out["rounds"] = []
     for r in range(dagger_rounds + 1):
         if r:  # DAgger: the model drives, the rule labels every state it visits
             policy = NumpyPolicy(trainer.arrays())
-            s2, a2, metrics, growth = collect(cfg, seconds, seed=10 + r, policy=policy)
+            s2, a2, _, metrics, growth = collect(cfg, seconds, seed=10 + r, policy=policy)
             states, actions = np.concatenate([states, s2]), np.concatenate([actions, a2])
             out["rounds"][-1]["error_by_25m"] = growth
             out["rounds"][-1]["collected_collisions"] = [m["collided"] for m in metrics]
@@ -115,10 +119,11 @@ def main() -> None:
     parser.add_argument("--dagger-rounds", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/policy_probe"))
     args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    setup_logging()
     results = [probe(f, args.seconds, args.evaluate_seconds, args.dagger_rounds) for f in ("paper", "reservation")]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "policy_probe.json").write_text(json.dumps(results, indent=1))
+    print("spread: |Δ rule action| between the closest quarter of state pairs of different vehicles (median, p90, share > 1 m/s²)")
     print(f"{'features':<12}{'spread':>8}{'round':>6}{'mse':>9}" + "".join(f"{'coll@' + str(int(d)):>11}" for d in DENSITIES)
           + f"{'disc':>7}")
     for res in results:
@@ -127,6 +132,9 @@ def main() -> None:
             disc = np.mean([x["discomfort_per_step"] for x in row["model_alone"]])
             print(f"{res['features']:<12}{res['spread']['median_spread']:>8.3f}{row['dagger_round']:>6}{row['train_mse']:>9.4f}"
                   f"{cells}{disc:>7.2f}")
+        sp = res["spread"]
+        print(f"{res['features']}: spread median {sp['median_spread']:.3f}, p90 {sp['p90_spread']:.3f}, "
+              f"share > 1 m/s² {sp['share_over_1']:.3f} (nearest-state distance median {sp['median_distance']:.3f})")
         growth = res["rounds"][0].get("error_by_25m")
         if growth:
             print(f"{res['features']}: mean |model − rule| per 25 m travelled from the entry (0–25 m, …, past the centre): "
