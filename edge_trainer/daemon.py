@@ -210,9 +210,12 @@ class EdgeTrainer:
             return
         (msg, arrays), problem = got, None
         with self._lock:
-            if problem is None and msg.run_id != self.run_id:
+            if msg.run_id != self.run_id:
+                self._run_lookup_due = True  # the reply to our lookup decides which run we are in
+                if self.run_id is None:
+                    return  # not in any run yet (just started): nothing to refuse
                 problem = "other_run"
-            elif problem is None and not msg.round <= self.last_round + self.cfg.limits.max_round_step:
+            elif not msg.round <= self.last_round + self.cfg.limits.max_round_step:
                 problem = "round_out_of_step"
             if problem is None and msg.version > self.global_version:
                 self.pending_global = (msg, arrays)

@@ -51,12 +51,13 @@ def collect(cfg, seconds: float, seed: int, policy=None):
 
 
 def action_spread(states: np.ndarray, actions: np.ndarray, vehicles: np.ndarray, queries: int = 2000, seed: int = 0) -> dict:
-    """How far the rule's action differs between a state and the nearest state of *another* vehicle
-    (scaled Euclidean distance): large differences between near-identical states are what no network of
-    the state can learn."""
+    """How far the rule's action differs between a state on the final 40 m before the conflict zone and
+    the nearest state of *another* vehicle (scaled Euclidean distance): large differences between
+    near-identical states are what no network of the state can learn."""
     rng = np.random.default_rng(seed)
     x = states / FEATURE_SCALE
-    pick = rng.choice(len(x), size=min(queries, len(x)), replace=False)
+    approach = np.nonzero((states[:, 0] > 5.0) & (states[:, 0] < 45.0))[0]
+    pick = rng.choice(approach, size=min(queries, len(approach)), replace=False)
     nearest, spread = [], []
     for i in pick:
         d = np.sqrt(((x - x[i]) ** 2).sum(axis=1))
@@ -65,9 +66,8 @@ def action_spread(states: np.ndarray, actions: np.ndarray, vehicles: np.ndarray,
         nearest.append(d[j])
         spread.append(abs(float(actions[j] - actions[i])))
     nearest, spread = np.asarray(nearest), np.asarray(spread)
-    close = nearest <= np.quantile(nearest, 0.25)
-    return {"median_distance": float(np.median(nearest)), "median_spread": float(np.median(spread[close])),
-            "p90_spread": float(np.quantile(spread[close], 0.9)), "share_over_1": float(np.mean(spread[close] > 1.0))}
+    return {"median_distance": float(np.median(nearest)), "median_spread": float(np.median(spread)),
+            "p90_spread": float(np.quantile(spread, 0.9)), "share_over_1": float(np.mean(spread > 1.0))}
 
 
 def fit(trainer, states, actions, epochs: int, rng) -> float:
@@ -123,7 +123,7 @@ def main() -> None:
     results = [probe(f, args.seconds, args.evaluate_seconds, args.dagger_rounds) for f in ("paper", "reservation")]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "policy_probe.json").write_text(json.dumps(results, indent=1))
-    print("spread: |Δ rule action| between the closest quarter of state pairs of different vehicles (median, p90, share > 1 m/s²)")
+    print("spread: |Δ rule action| between a state 5–45 m from the centre and the nearest state of another vehicle")
     print(f"{'features':<12}{'spread':>8}{'round':>6}{'mse':>9}" + "".join(f"{'coll@' + str(int(d)):>11}" for d in DENSITIES)
           + f"{'disc':>7}")
     for res in results:

@@ -88,6 +88,8 @@ def test_vehicle_and_trainer_start_from_a_model_file(tmp_path):
 def test_trainer_adopts_its_runs_newer_global_model_when_idle(tmp_path):
     session = FakeSession()
     et = EdgeTrainer(cfg(tmp_path), session, "A", 300.0, StopFlag(install=False))
+    et.on_global(global_model(3, seed=7))  # not in a run yet (just started): ignored, and the run looked up
+    assert et.pending_global is None and et.rejects.snapshot() == {} and et._run_lookup_due
     et.run_id, et.last_round = RUN, 2
     et.on_global(global_model(3, seed=7, run="f" * 16))
     assert et.pending_global is None and et.rejects.snapshot() == {"global_model:other_run": 1}
