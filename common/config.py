@@ -88,6 +88,9 @@ class RuleParams(_Section):
     lane_headway: float = Field(0.8, gt=0, description="min time between same-lane vehicles at their first conflict point (s)")
     shield_slot_tolerance: float = Field(
         0.1, ge=0, description="safety fallback: the rule takes over a model-driven vehicle this far off its slot (s)")
+    shield_zone_margin: float = Field(3.0, ge=0, description="safety fallback: the rule drives from this far before the conflict zone (m)")
+    shield_max_deviation: float = Field(
+        1.0, gt=0, description="safety fallback: the rule takes over where the model's action differs from its own by more (m/s²)")
     comfort_accel: float = Field(2.0, gt=0, description="acceleration the planned profile uses (m/s²)")
     jerk_limit: float = Field(5.0, gt=0, description="max |Δa|/T of the default expert (m/s³)")
     tracking_gain: float = Field(1.5, gt=0, description="speed-tracking gain (1/s)")

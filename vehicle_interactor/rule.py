@@ -225,13 +225,21 @@ def own_lane_leader(fleet: Fleet, egos: tuple[np.ndarray, np.ndarray, np.ndarray
     return d[rows, i], np.where(np.isfinite(d[rows, i]), fleet.velocity[b, lane][rows, i], 0.0)
 
 
-def shield_breaks(a_model: np.ndarray, position: np.ndarray, velocity: np.ndarray, plan_time: np.ndarray, now: float,
-                  lead_gap: np.ndarray, lead_velocity: np.ndarray, world: WorldParams, rule: RuleParams) -> np.ndarray:
-    """Where the model's action would break the vehicle's reservation or headway (the safety fallback).
+def shield_breaks(a_model: np.ndarray, a_rule: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+                  plan_time: np.ndarray, now: float, lead_gap: np.ndarray, lead_velocity: np.ndarray,
+                  world: WorldParams, rule: RuleParams) -> np.ndarray:
+    """Where the rule takes a model-driven vehicle over for this step (the safety fallback):
 
-    Headway: the action exceeds the IDM bound behind the same-lane leader. Reservation: one step under the
-    action, the vehicle could no longer reach its first conflict point within ``rule.shield_slot_tolerance``
-    of its slot at the plan's comfortable rate (too late even accelerating, or too early even slowing to v_min)."""
+    * headway: the model's action exceeds the IDM bound behind the same-lane leader;
+    * reservation: one step under the action, the vehicle could no longer reach its first conflict point
+      within ``rule.shield_slot_tolerance`` of its slot at the plan's comfortable rate (too late even
+      accelerating, or too early even slowing to v_min);
+    * the conflict zone itself (from ``rule.shield_zone_margin`` before the first conflict point until the
+      vehicle has left the second): the reservation assumes it is crossed at v_max;
+    * deviation: the action differs from the rule's by more than ``rule.shield_max_deviation``, as in
+      SafeDAgger (the expert takes over where the novice strays from it); measured: the other three alone
+      still let a badly trained model collide.
+    """
     dt = world.dt
     headway = a_model > idm_bound(lead_gap, velocity, lead_velocity, world, rule)
     v1 = np.clip(velocity + a_model * dt, world.v_min, world.v_max)
@@ -242,7 +250,9 @@ def shield_breaks(a_model: np.ndarray, position: np.ndarray, velocity: np.ndarra
     a = rule.comfort_accel  # the plan's own rate: the rule keeps full braking/acceleration in hand to recover
     too_late = earliest_arrival(d, v1, a, world.v_max) > remaining + rule.shield_slot_tolerance
     too_early = latest_arrival(d, v1, a, world.v_min, world.v_max) < remaining - rule.shield_slot_tolerance
-    return headway | (tracking & (too_late | too_early))
+    in_zone = (position <= world.conflict_offset + rule.shield_zone_margin) & (position >= world.exit_position)
+    strays = np.abs(a_model - a_rule) > rule.shield_max_deviation
+    return headway | (tracking & (too_late | too_early)) | in_zone | strays
 
 
 def dagger_actions(a_model: np.ndarray, a_rule: np.ndarray, driven: np.ndarray, breaks: np.ndarray | None) -> np.ndarray:

@@ -264,7 +264,7 @@ class World:
         breaks = None
         if self.config.learning.shield:
             lead_gap, lead_v = own_lane_leader(fleet, egos)
-            breaks = shield_breaks(a_model, fleet.position[egos], fleet.velocity[egos], fleet.plan_time[egos], now,
+            breaks = shield_breaks(a_model, a_rule, fleet.position[egos], fleet.velocity[egos], fleet.plan_time[egos], now,
                                    lead_gap, lead_v, self.world, self.rule)
             self.shield_stats[2] += int((driven & breaks).sum())
         self.shield_stats[0] += int(driven.sum())

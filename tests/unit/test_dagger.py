@@ -39,25 +39,26 @@ def test_model_share_is_about_the_share_asked_for():
     assert abs(model_driven(ids, 0.3).mean() - 0.3) < 0.02
 
 
-def test_shield_keeps_headway_and_slot():
+def breaks(a_model, position, velocity, plan, lead_gap=np.inf, lead_v=0.0, a_rule=None):
+    a_model = np.atleast_1d(np.asarray(a_model, dtype=float))
+    a_rule = a_model if a_rule is None else np.atleast_1d(np.asarray(a_rule, dtype=float))
+    return shield_breaks(a_model, a_rule, np.atleast_1d(position), np.atleast_1d(velocity), np.atleast_1d(plan), 0.0,
+                         np.atleast_1d(lead_gap), np.atleast_1d(lead_v), CFG.world, CFG.rule).tolist()
+
+
+def test_shield_keeps_slot_headway_zone_and_the_rules_neighbourhood():
     w, r = CFG.world, CFG.rule
-    # on its plan: 100 m to go at v_max, slot exactly then → no break for cruising, a break for braking hard
-    v = np.array([13.0, 13.0])
-    pos = np.array([105.0, 105.0])
-    plan = np.array([100.0 / 13.0, 100.0 / 13.0])
-    far = np.array([np.inf, np.inf])
-    breaks = shield_breaks(np.array([0.0, -3.0]), pos, v, plan, 0.0, far, np.zeros(2), w, r)
-    assert breaks.tolist() == [False, False]  # one hard-braking step is still recoverable at the comfortable rate
-    late = shield_breaks(np.array([0.0]), np.array([105.0]), np.array([5.0]), np.array([100.0 / 13.0]), 0.0,
-                         np.array([np.inf]), np.zeros(1), w, r)
-    assert late.tolist() == [True]  # at 5 m/s it cannot make a slot planned at v_max
-    assert earliest_arrival(100.0, 5.0, r.comfort_accel, w.v_max) > 100.0 / 13.0
-    close = shield_breaks(np.array([3.0]), np.array([105.0]), np.array([13.0]), np.array([np.nan]), 0.0,
-                          np.array([8.0]), np.array([5.0]), w, r)
-    assert close.tolist() == [True]  # 8 m behind a slower leader: no accelerating
-    free = shield_breaks(np.array([1.0]), np.array([105.0]), np.array([8.0]), np.array([np.nan]), 0.0,
-                         np.array([np.inf]), np.zeros(1), w, r)
-    assert free.tolist() == [False]
+    on_plan = 100.0 / 13.0  # 100 m to the first conflict point at v_max
+    assert breaks([0.0, -3.0], [105.0, 105.0], [13.0, 13.0], [on_plan, on_plan]) == [False, False]  # one hard step is recoverable
+    assert breaks(0.0, 105.0, 5.0, on_plan) == [True]  # at 5 m/s it cannot make a slot planned at v_max
+    assert earliest_arrival(100.0, 5.0, r.comfort_accel, w.v_max) > on_plan
+    assert breaks(0.0, 105.0, 13.0, on_plan + 0.5) == [False]  # early is recoverable by slowing down
+    assert breaks(3.0, 105.0, 13.0, np.nan, lead_gap=8.0, lead_v=5.0) == [True]  # 8 m behind a slower leader
+    assert breaks(1.0, 105.0, 8.0, np.nan) == [False]
+    assert breaks(0.0, [w.conflict_offset + r.shield_zone_margin - 0.1, 0.0, -w.conflict_offset + 0.1], 13.0, np.nan) == [True] * 3
+    assert breaks(0.0, w.conflict_offset + r.shield_zone_margin + 0.5, 13.0, np.nan) == [False]
+    assert breaks(1.5, 105.0, 8.0, np.nan, a_rule=1.5 - r.shield_max_deviation - 0.01) == [True]  # strays from the rule
+    assert breaks(1.5, 105.0, 8.0, np.nan, a_rule=1.5 - r.shield_max_deviation + 0.01) == [False]
 
 
 def test_dagger_actions_pick_per_vehicle():
@@ -96,7 +97,7 @@ def test_dagger_with_no_share_is_the_rule_and_both_engines_agree():
 
 
 def test_shield_keeps_an_untrained_model_collision_free_and_takes_over_only_when_on():
-    policy = NumpyPolicy(initial_arrays(0))
+    policy = NumpyPolicy(initial_arrays(1))
     world = World(CFG, [2100], seed=6)
     for _ in range(900):
         world.step("dagger", policy, model_share=1.0)
