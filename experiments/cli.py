@@ -20,6 +20,7 @@ def experiment(
     out: Annotated[Path, typer.Option(help="output folder: results.json, report.md, the PNG figures, runs/")] = Path("runs/experiment"),
     seeds: Annotated[Optional[int], typer.Option(min=1, help="training runs per variant (default: 3, --quick 2)")] = None,
     figures_to: Annotated[Optional[Path], typer.Option(help="also copy the PNG figures into this folder (e.g. docs/figures)")] = None,
+    report_only: Annotated[bool, typer.Option(help="only rebuild report.md and the figures from --out's results.json")] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_json: LogJsonOpt = False,
@@ -27,7 +28,7 @@ def experiment(
 ) -> None:
     """Run the paper's experiments over real processes; write results.json, figures and report.md into --out."""
     from experiments.profile import FULL, QUICK
-    from experiments.suite import PARTS, run_parts
+    from experiments.suite import PARTS, rerender, run_parts
 
     setup_logging(log_json, log_level)
     if log_level.upper() == "INFO":
@@ -35,6 +36,13 @@ def experiment(
             logging.getLogger(name).setLevel(logging.WARNING)
     if part not in PART_NAMES:
         fail(f"PART must be one of {', '.join(PART_NAMES)}, got {part!r}")
+    if report_only:
+        try:
+            rerender(out, figures_to)
+        except FileNotFoundError as exc:
+            fail(str(exc))
+        typer.echo(f"rebuilt {out / 'report.md'} and the figures from {out / 'results.json'}")
+        return
     daemon_config(config, list(set_ or []), None)  # a bad --set fails here, before any run starts
     profile = (QUICK if quick else FULL).with_seeds(seeds)
     parts = list(PARTS) if part == "all" else [part]

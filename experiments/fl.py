@@ -78,12 +78,12 @@ def report(result: dict) -> str:
     rows = [[label, *indicator_cells(s)] for label, s in result["overall"].items() if s]
     lines += [table(["variant", *INDICATOR_HEADS], rows), "", "Between strategies (Welch, over the seeds):\n"]
     pairs = result["strategy_differences"]
-    lines += [comparison_table("a − b", [(pair, mode, by_mode[mode]) for pair, by_mode in pairs.items() for mode in MODES],
-                               "a", "b"), ""]
+    lines += [comparison_table("a − b", [(pair, mode, by_mode[mode], *pair.split(" − ")) for pair, by_mode in pairs.items()
+                                         for mode in MODES]), ""]
     if "density − uniform" in pairs:
         sides = [winner(pairs["density − uniform"]["model"][k], k) for k in INDICATORS]
         lines.append(claim("density-aware outperforms same-proportion (uniform) in all three indicators.", directional(sides),
-                           tally(sides, "density", "uniform") + " indicators (model alone)."))
+                           tally(sides, "density", "uniform", "indicators (model alone)") + "."))
     lines += ["", "Federated (density) against each local training (Welch, over the seeds):\n"]
     lines += [comparison_table("local at", [(d, mode, by_mode[mode]) for d, by_mode in result["federated_minus_local"].items()
                                             for mode in MODES], "federated", "local"), ""]

@@ -64,10 +64,13 @@ def difference(what: str, a: str, b: str, e: dict | Estimate, lower_is_better: b
     return f"{what}: {a} − {b} = {fmt(e, digits, pct)} (95 % CI {interval(e, digits, pct)}, Welch, ≥ {e.n} runs a side): {tail}."
 
 
-def comparison_table(first: str, rows: Sequence[tuple[str, str, dict]], a: str, b: str) -> str:
-    """Rows (label, mode, indicator → difference a − b): each cell the difference and its verdict."""
-    body = [[label, mode, *(f"{fmt(diffs[key], digits_of(key))}: {outcome(winner(diffs[key], key), a, b)}" for key in INDICATORS)]
-            for label, mode, diffs in rows]
+def comparison_table(first: str, rows: Sequence[tuple], a: str = "a", b: str = "b") -> str:
+    """Rows (label, mode, indicator → difference a − b[, a's name, b's name]): each cell the difference
+    (3 decimals, so that a difference beyond the noise never reads 0.00) and its verdict."""
+    body = []
+    for label, mode, diffs, *names in rows:
+        na, nb = names or (a, b)
+        body.append([label, mode, *(f"{fmt(diffs[key], 3)}: {outcome(winner(diffs[key], key), na, nb)}" for key in INDICATORS)])
     return table([first, "mode", *(f"{a} − {b}: {NAMES[key]}" for key in INDICATORS)], body)
 
 
@@ -81,8 +84,9 @@ def directional(sides: Sequence[str]) -> str:
     return "reproduced" if all(s == "a" for s in sides) else "not shown"
 
 
-def tally(sides: Sequence[str], a: str, b: str) -> str:
-    return (f"{a} better beyond the noise in {sides.count('a')} of {len(sides)}, {b} better in {sides.count('b')}, "
+def tally(sides: Sequence[str], a: str, b: str, what: str) -> str:
+    """'of 4 training densities: IL better beyond the noise in 3, RL in 0, within the noise in 1'."""
+    return (f"of {len(sides)} {what}: {a} better beyond the noise in {sides.count('a')}, {b} in {sides.count('b')}, "
             f"within the noise in {sides.count('noise')}")
 
 

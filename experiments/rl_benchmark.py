@@ -86,11 +86,12 @@ def report(result: dict) -> str:
     for key, text in (("collision_ratio", "safety"), ("mean_velocity", "efficiency")):
         sides = [winner(by_mode["model"][key], key) for by_mode in diffs.values()]
         lines.append(claim(f"IL outperforms RL in {text} (model alone).", directional(sides),
-                           tally(sides, "IL", "RL") + " training densities."))
+                           tally(sides, "IL", "RL", "training densities") + "."))
     mixed = result["model_rule_collided"]
-    lines.append(claim("the rule makes IL collision-free but cannot effectively assist RL (model+rule).",
-                       mixed["il"] == 0 and mixed["rl"] > 0,
-                       f"model+rule collided {mixed['il']} vehicles with IL models, {mixed['rl']} with DDPG models."))
+    lines.append(claim("with the rule mixed in (model+rule) the IL model is collision-free in all cases.", mixed["il"] == 0,
+                       f"{mixed['il']} vehicles collided with IL models."))
+    lines.append(claim("the rule mixed in cannot make the RL model collision-free.", mixed["rl"] > 0,
+                       f"{mixed['rl']} vehicles collided with DDPG models."))
     if result["failed"]:
         lines.append(f"\nFailed runs (left out): {', '.join(result['failed'])}.")
     return "\n".join(lines) + "\n"

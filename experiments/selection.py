@@ -161,7 +161,7 @@ def report(result: dict) -> str:
         steps = [(b, a, welch(vs[b]["savings"], vs[a]["savings"])) for a, b in zip(ordered, ordered[1:])]
         sides = [verdict(e, lower_is_better=False) for *_, e in steps]
         lines.append(claim("a higher p brings less communication.", directional(sides),
-                           tally(sides, "the higher p", "the lower p") + " steps of p: "
+                           tally(sides, "the higher p", "the lower p", "steps of p") + ": "
                            + "; ".join(difference("saving", b, a, e.as_dict(), False, 2, pct=True) for b, a, e in steps)))
     up_to_10 = [v for v in vs.values() if v["p"] is not None and v["p"] <= 0.1 and v["loss_runs"]]
     if up_to_10:

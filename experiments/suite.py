@@ -91,6 +91,20 @@ def run_parts(parts: list[str], out: Path, profile: Profile, config: Path | None
     return results
 
 
+def rerender(out: Path, figures_to: Path | None = None) -> dict:
+    """report.md and every part's figures again from out/results.json, without running anything (after a
+    change to the report or the plots)."""
+    results = load(Path(out) / "results.json")
+    if not results.get("parts"):
+        raise FileNotFoundError(f"no results.json with parts in {out}")
+    for name, result in results["parts"].items():
+        result["figures"] = PARTS[name].figures(result, Path(out))
+    write(Path(out), results)
+    if figures_to is not None:
+        copy_figures(results, Path(out), figures_to)
+    return results
+
+
 def write(out: Path, results: dict) -> None:
     """results.json and report.md, each written whole (a temporary file renamed over the old one)."""
     results = clean(results)

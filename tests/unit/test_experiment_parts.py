@@ -202,3 +202,16 @@ def test_a_part_run_into_a_folder_replaces_only_its_entry(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert text.index("## The rule") < text.index("## Federated against local training")
     assert (tmp_path / "docs" / "rule.png").read_bytes().startswith(PNG) and not (tmp_path / "docs" / "fl_perf.png").exists()
+
+
+def test_report_only_rebuilds_from_results_json(tmp_path):
+    runner = CliRunner()
+    missing = runner.invoke(app, ["experiment", "all", "--report-only", "--out", str(tmp_path)])
+    assert missing.exit_code == 2 and "no results.json" in missing.output
+    runs = {"300": [record(f"l300-{s}", 2.0 + 0.01 * s) for s in range(2)]}
+    part = {**il.analyse(runs, RULE_ROWS, DENSITIES, local_steps=60), "wall_s": 3.0}
+    (tmp_path / "results.json").write_text(json.dumps(clean({"meta": {}, "parts": {"il": part}, "runs": {}})))
+    done = runner.invoke(app, ["experiment", "all", "--report-only", "--out", str(tmp_path)])
+    assert done.exit_code == 0, done.output
+    assert "## Imitation learning" in (tmp_path / "report.md").read_text()
+    assert (tmp_path / "il_perf.png").read_bytes().startswith(PNG)
