@@ -1,11 +1,11 @@
 """The paper's benchmark RL learner (Section V-C, Fig. RL_perf): DDPG in one process, beside the federated IL.
 
-    python -m experiments.rl --density 1200 --episodes 40 --seed 0 [--out runs/rl.json]
+    python -m experiments.rl --density 1200 --episodes 10 --seed 0 [--out runs/rl.json]
 
 Every vehicle of one intersection at one training density is driven by the actor plus exploration
-noise (Ornstein-Uhlenbeck per vehicle); each step's per-vehicle rows are joined with the next step's on (intersection,
-vehicle id) into transitions (s, a, r, s', done) for a bounded replay buffer, and the actor and a
-critic Q(s, a) are trained with DDPG (target networks, soft update). The actor *is* the project's
+noise (Gaussian, or Ornstein-Uhlenbeck per vehicle); each step's per-vehicle rows are joined with the
+next step's on (intersection, vehicle id) into transitions (s, a, r, s', done) for a bounded replay
+buffer, and the actor and a critic Q(s, a) are trained with DDPG (target networks, soft update). The actor *is* the project's
 policy (`edge_trainer.policy_net.PolicyNet`), so its weights drive `common.policy.NumpyPolicy` and
 `deploy.launcher.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
 docs/DESIGN-CHOICES.md, "RL benchmark (DDPG)". Each episode is a fresh `World` with its own seed
@@ -38,7 +38,7 @@ from vehicle_interactor.physics import vehicle_xy
 from vehicle_interactor.world import World
 
 log = logging.getLogger("ducf.experiments.rl")
-DEFAULT_EPISODES = 40  # ≈ 1 min of training per density on one core (docs/DESIGN-CHOICES.md)
+DEFAULT_EPISODES = 10  # 6000 gradient steps (the paper's convergence), ≈ 30 s of CPU per density (docs/DESIGN-CHOICES.md)
 QUICK_EPISODES = 2  # a few seconds: smoke runs and quick experiment sizes
 TRAIN_SEED_BASE = 1_000_000  # episode e of run seed s uses world seed base + 1000·s + e: never an evaluation seed
 EVAL_DENSITIES = tuple(float(d) for d in range(300, 2101, 300))
@@ -51,13 +51,14 @@ class DDPGParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     gamma: float = Field(0.8, ge=0, lt=1, description="discount per 0.1 s step (paper)")
-    tau: float = Field(0.99, ge=0, le=1, description="soft update θ' ← τ·θ' + (1−τ)·θ: the share the target keeps (paper's 0.99)")
+    tau: float = Field(0.99, ge=0, le=1,
+                       description="soft update θ' ← τ·θ' + (1−τ)·θ: the share the target keeps (paper's 0.99)")
     lr_actor: float = Field(1e-4, gt=0, description="Adam, decays linearly to 0 over the run (paper: 0.001 → 0)")
     lr_critic: float = Field(1e-3, gt=0, description="Adam, decays linearly to 0 over the run")
     batch_size: int = Field(48, ge=1, description="transitions per gradient step (paper)")
     buffer_size: int = Field(100_000, ge=1, description="replay ring capacity (transitions)")
-    noise: Literal["gaussian", "ou"] = Field("ou", description="exploration: i.i.d. Gaussian, or Ornstein-Uhlenbeck per vehicle")
-    noise_sigma: float = Field(1.0, ge=0, description="std of the exploration noise on the acceleration (m/s²; OU: stationary)")
+    noise: Literal["gaussian", "ou"] = Field("gaussian", description="exploration: i.i.d. Gaussian, or OU per vehicle")
+    noise_sigma: float = Field(0.5, ge=0, description="std of the noise on the acceleration (m/s²; OU: stationary)")
     noise_theta: float = Field(1.0, gt=0, description="OU mean reversion (1/s): the noise stays correlated ~1/θ s")
     warmup_transitions: int = Field(1_000, ge=1, description="no gradient step before the buffer holds this many")
     updates_per_step: int = Field(1, ge=0, description="gradient steps per simulation step (0.1 s)")
@@ -65,7 +66,7 @@ class DDPGParams(BaseModel):
     w_velocity: float = Field(1.0, ge=0, description="efficiency weight on v/v_max − 1")
     w_jerk: float = Field(0.1, ge=0, description="comfort weight on (j / jerk_ref)²")
     jerk_ref: float = Field(10.0, gt=0, description="jerk scale (m/s³): j² = 100 is the paper's discomfort level")
-    w_gap: float = Field(2.0, ge=0, description="safety weight on max(0, 1 − d/gap_safe)², d the distance to the nearest vehicle")
+    w_gap: float = Field(2.0, ge=0, description="safety weight on max(0, 1 − d/gap_safe)², d: nearest vehicle (m)")
     gap_safe: float = Field(5.0, gt=0, description="distance below which proximity costs (m; collisions are < 2 m)")
     collision_penalty: float = Field(50.0, ge=0, description="subtracted on a vehicle's first collision (terminal)")
 
@@ -85,9 +86,9 @@ def step_reward(
     """r = w_v·(v/v_max − 1) − w_j·(j/j_ref)² − w_g·max(0, 1 − d/d_safe)² − C·[first collision].
 
     v and a_new are after the step, j = (a_new − a_old)/T, d the centre-to-centre distance to the
-    nearest other vehicle after the step (inf once the vehicle has left). Every term is ≤ 0, so ending an episode (exit, done = 1)
-    never costs future reward: driving fast to the exit is what pays. C exceeds the largest
-    discounted cost of driving on, so a collision is never a way out either."""
+    nearest other vehicle after the step (inf once the vehicle has left). Every term is ≤ 0, so ending
+    an episode (exit, done = 1) never costs future reward: driving fast to the exit is what pays. C
+    exceeds the largest discounted cost of driving on, so a collision is never a way out either."""
     jerk = (np.asarray(accel_new, dtype=float) - np.asarray(accel_old, dtype=float)) / world.dt
     efficiency = params.w_velocity * (np.asarray(velocity, dtype=float) / world.v_max - 1.0)
     comfort = params.w_jerk * (jerk / params.jerk_ref) ** 2
@@ -404,8 +405,8 @@ def main() -> None:
         rows += evaluate(cfg, result.weights, args.eval_densities, args.eval_seconds, args.eval_seeds, modes)
     print(f"# evaluation: held-out seeds, {args.eval_seeds} × {args.eval_seconds:g} s")
     for r in rows:
-        print("{mode:10s} density {density:6.0f}  vehicles {vehicles:4d}  collided {collided:3d}  "
-              "collision_ratio {collision_ratio:.4f}  v {mean_velocity:5.2f}  disc/step {discomfort_per_step:8.2f}".format(**r))
+        print("{mode:10s} density {density:6.0f}  vehicles {vehicles:4d}  collided {collided:3d}  collision_ratio "
+              "{collision_ratio:.4f}  v {mean_velocity:5.2f}  disc/step {discomfort_per_step:8.2f}".format(**r))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"train_s": train_s, "config": result.config, "curve": result.curve,

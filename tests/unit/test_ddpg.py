@@ -10,8 +10,8 @@ from torch import nn
 from common.config import load_config
 from common.policy import NumpyPolicy, expected_shapes, initial_arrays
 from experiments.rl import (
-    DDPGParams, ExplorationNoise, ReplayBuffer, fleet_outcome, join_transitions, nearest_distance, soft_update, step_reward, train_ddpg,
-    vehicle_keys,
+    DDPGParams, ExplorationNoise, ReplayBuffer, fleet_outcome, join_transitions, nearest_distance, soft_update,
+    step_reward, train_ddpg, vehicle_keys,
 )
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import FIRST_CROSS
