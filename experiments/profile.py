@@ -51,12 +51,14 @@ def seed_sets(seed: int) -> list[str]:
     return [f"learning.seed={seed}", f"vehicle.seed={seed + 1}"]
 
 
-# 10 rounds × 360 steps: 3,600 gradient steps a run (the paper's 6,000 do not fit 30 minutes with three
-# seeds of every variant; measured ~40 s a four-intersection run, ~17 s a one-intersection run).
+# 10 rounds × 300 steps: 3,000 gradient steps a run, half the paper's 6,000, and DDPG 5 episodes × 60 s:
+# the 300 simulated seconds of experience an IL run's trainer learns from. A first full run with 3,600
+# steps, 10 DDPG episodes and 120 s evaluations took 45 minutes on this 2-core machine while other work
+# loaded it (load average 4 to 12), the training runs taking 78 % of it; hence the smaller sizes here.
 FULL = Profile(
-    name="full", seeds=3, rounds=10, local_steps=360, train_densities=PAPER_TRAIN_DENSITIES,
-    eval_densities=PAPER_EVAL_DENSITIES, eval_seconds=120.0, eval_seeds=3,
-    discard_factors=(0.0, 0.01, 0.02, 0.05, 0.1, 0.2), rl_episodes=10, rl_episode_seconds=60.0,
+    name="full", seeds=3, rounds=10, local_steps=300, train_densities=PAPER_TRAIN_DENSITIES,
+    eval_densities=PAPER_EVAL_DENSITIES, eval_seconds=60.0, eval_seeds=3,
+    discard_factors=(0.0, 0.01, 0.02, 0.05, 0.1, 0.2), rl_episodes=5, rl_episode_seconds=60.0,
     rule_seeds=20, rule_seconds=300.0,
 )
 # the whole pipeline in a few minutes: two densities, two rounds of 60 steps, two seeds

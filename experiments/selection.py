@@ -120,7 +120,7 @@ def figures(result: dict, out: Path) -> list[str]:
 
 def report(result: dict) -> str:
     from experiments.report import against_paper, claim, difference, directional, fmt, table, tally
-    from experiments.stats import verdict
+    from experiments.stats import Estimate, verdict
 
     vs, base = result["variants"], result["baseline"]
     lines = ["## Loss-aware experience selection (Figs. save_loss, save_ratio, Table save_perf)\n",
@@ -136,7 +136,7 @@ def report(result: dict) -> str:
                      fmt(v["saving"], 2, pct=True) if v["saving"] else "—", f"{paper:.2%}" if paper else "—",
                      f"{fmt(v['loss_first'], 4)} → {fmt(v['loss_last'], 4)}" if v["loss_first"] else "—", fell, vs_p0])
     lines += [table(["variant", "⌊p·B⌋", "generated (all runs)", "published (watcher)", "saving", "paper", "loss first → last",
-                     "loss fell", "last loss − p = 0's"], rows), ""]
+                     "last < first round", "last loss − p = 0's"], rows), ""]
     perf_rows = []
     for label, v in vs.items():
         if not v["overall"]:
@@ -161,13 +161,16 @@ def report(result: dict) -> str:
         steps = [(b, a, welch(vs[b]["savings"], vs[a]["savings"])) for a, b in zip(ordered, ordered[1:])]
         sides = [verdict(e, lower_is_better=False) for *_, e in steps]
         lines.append(claim("a higher p brings less communication.", directional(sides),
-                           tally(sides, "the higher p", "the lower p", "steps of p") + ": "
-                           + "; ".join(difference("saving", b, a, e.as_dict(), False, 2, pct=True) for b, a, e in steps)))
-    up_to_10 = [v for v in vs.values() if v["p"] is not None and v["p"] <= 0.1 and v["loss_runs"]]
+                           tally(sides, "the higher p", "the lower p", "steps of p") + ":"))
+        lines += ["  - " + difference("saving", b, a, e.as_dict(), False, 2, pct=True) for b, a, e in steps]
+    # "converges": the last round's loss is not above p = 0's beyond the noise (a first round's loss is no
+    # reference: it is measured on the little, easy experience of the first episode)
+    up_to_10 = [(label, v) for label, v in vs.items() if v["p"] is not None and 0 < v["p"] <= 0.1 and "loss_last_minus_p0" in v]
     if up_to_10:
-        lines.append(claim("with p ≤ 10 % training converges.", all(v["loss_fell"] == v["loss_runs"] for v in up_to_10),
-                           "the last round's loss was below the first round's in "
-                           f"{sum(v['loss_fell'] for v in up_to_10)} of {sum(v['loss_runs'] for v in up_to_10)} runs."))
+        sides = [verdict(Estimate.from_dict(v["loss_last_minus_p0"]), lower_is_better=True) for _, v in up_to_10]
+        lines.append(claim("with p ≤ 10 % training still converges (last-round loss not above p = 0's beyond the noise).",
+                           None if "unknown" in sides else "b" not in sides,
+                           ", ".join(f"{label}: {fmt(v['loss_last_minus_p0'], 4)}" for label, v in up_to_10) + "."))
     collided = {label: v["overall"]["model+rule"]["collision_ratio"]["mean"] for label, v in vs.items() if v["overall"]}
     lines.append(claim("model+rule has 0 % collisions at every p (Table save_perf).", all(c == 0 for c in collided.values()),
                        ", ".join(f"{label}: {c:.4f}" for label, c in collided.items()) + "."))

@@ -135,7 +135,7 @@ def test_selection_counts_savings_and_the_adaptive_variant_is_data(monkeypatch, 
     assert v["p = 0.1"]["loss_fell"] == 0 and v["p = 0"]["loss_fell"] == 3
     text = selection.report(clean(result))
     assert "a higher p brings less communication. Here: reproduced" in text
-    assert "with p ≤ 10 % training converges. Here: **not reproduced**" in text  # p = 0.1's loss rose
+    assert "with p ≤ 10 % training still converges (last-round loss not above p = 0's beyond the noise). Here: **not reproduced**" in text
     assert "Communication saved at p = 0.1: 12.10 ± " in text and "12.80 % in the paper" in text
     assert selection.figures(clean(result), tmp_path) == ["save_loss.png", "save_ratio.png"]
 
