@@ -61,8 +61,8 @@ def figures(result: dict, out: Path) -> list[str]:
     from experiments.plots import performance_figure
 
     series = {label: perf for label, perf in result["perf"].items() if perf}
-    performance_figure(out / "fl_perf.png", "Fig. FL_perf: federated (per strategy) against local training",
-                       result["densities"], series, result["rule"], MODES)
+    performance_figure(out / "fl_perf.png", "Fig. FL_perf: federated (per strategy) against local training (dashed)",
+                       result["densities"], series, result["rule"], MODES, dashed=[s for s in series if s.startswith("local")])
     return ["fl_perf.png"]
 
 

@@ -34,9 +34,10 @@ def _bounds(estimates: Sequence[dict]) -> tuple[list[float], list[float], list[f
 
 
 def performance_figure(path: Path, title: str, densities: Sequence[float], series: dict[str, dict],
-                       rule: dict | None, modes: Sequence[str]) -> Path:
+                       rule: dict | None, modes: Sequence[str], dashed: Sequence[str] = ()) -> Path:
     """A row per driving mode, a column per indicator (safety, discomfort, efficiency) against the
-    evaluation density, one line per series (label → `runs.performance` dict) and the rule in black."""
+    evaluation density, one line per series (label → `runs.performance` dict; those in `dashed` dashed)
+    and the rule in black."""
     plt = _pyplot()
     fig, axes = plt.subplots(len(modes), len(INDICATORS), figsize=(4.2 * len(INDICATORS), 3.2 * len(modes)), squeeze=False)
     for row, mode in zip(axes, modes):
@@ -45,7 +46,8 @@ def performance_figure(path: Path, title: str, densities: Sequence[float], serie
                 if mode in perf:
                     means, lo, hi = _bounds(perf[mode][key])  # every indicator is ≥ 0: so is the bar drawn
                     err = [[m - max(low, 0.0) for m, low in zip(means, lo)], [high - m for m, high in zip(means, hi)]]
-                    ax.errorbar(densities, means, yerr=err, marker="o", markersize=3.5, capsize=3, label=label)
+                    ax.errorbar(densities, means, yerr=err, marker="o", markersize=3.5, capsize=3, label=label,
+                                linestyle="--" if label in dashed else "-")
             if rule is not None:
                 ax.plot(densities, rule[key], color="black", marker="s", markersize=3.5, label="rule")
             ax.set_xlabel("traffic density (veh/lane/hour)")
