@@ -120,8 +120,8 @@ class LearningParams(_Section):
     selection: Literal["loss", "adaptive"] = Field(
         "loss", description="loss: Eq. 13 alone; adaptive: also skip a vehicle's near-duplicate steps (docs/DESIGN-CHOICES.md)")
     novelty_min_change: float = Field(
-        0.02, ge=0, description="adaptive: upload a step that changed by more than this (mean scaled state change, or action/3)")
-    novelty_high_loss: float = Field(0.05, ge=0, description="adaptive: always upload a step whose loss exceeds this")
+        0.03, ge=0, description="adaptive: upload a step that changed by more than this (mean scaled state change, or action/3)")
+    novelty_high_loss: float = Field(0.2, ge=0, description="adaptive: always upload a step whose loss exceeds this")
     mix_epsilon: float = Field(0.5, ge=0, le=1, description="ε of Eq. (weighted_operation)")
     hidden: int = Field(64, ge=1)
     seed: int = 0
