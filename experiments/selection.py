@@ -156,12 +156,19 @@ def report(result: dict) -> str:
             lines.append("- " + against_paper(f"Communication saved at {label}", v["saving"], PAPER_SAVING[v["p"]]))
         if not v["counts_agree"]:
             lines.append(f"- At {label} the watcher's message count differs from the vehicles' upload counter.")
-    ordered = [label for _, label in sorted((v["p"], label) for label, v in vs.items() if v["p"] is not None and v["saving"])]
+    # p values > 0 with the same ⌊p·B⌋ pick the same order statistic in Eq. 13 (p = 0 sets no threshold at all):
+    # only steps that change what Eq. 13 computes are compared
+    ordered, seen_index = [], set()
+    for p, label in sorted((v["p"], label) for label, v in vs.items() if v["p"] is not None and v["saving"]):
+        key = vs[label].get("order_index") if p > 0 else "none"
+        if key not in seen_index:
+            seen_index.add(key)
+            ordered.append(label)
     if len(ordered) > 1:
         steps = [(b, a, welch(vs[b]["savings"], vs[a]["savings"])) for a, b in zip(ordered, ordered[1:])]
         sides = [verdict(e, lower_is_better=False) for *_, e in steps]
         lines.append(claim("a higher p brings less communication.", directional(sides),
-                           tally(sides, "the higher p", "the lower p", "steps of p") + ":"))
+                           tally(sides, "the higher p", "the lower p", "steps of ⌊p·B⌋ (p of equal ⌊p·B⌋ not compared)") + ":"))
         lines += ["  - " + difference("saving", b, a, e.as_dict(), False, 2, pct=True) for b, a, e in steps]
     # "converges": the last round's loss is not above p = 0's beyond the noise (a first round's loss is no
     # reference: it is measured on the little, easy experience of the first episode)
