@@ -10,12 +10,13 @@ towards the previous round's.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from experiments.runs import (
     curve_estimates, local_spec, loss_curve, ok, overall, per_run, performance, rule_mean, rule_performance,
 )
-from experiments.stats import mean_ci, reduction_to_constant
+from experiments.stats import Estimate, mean_ci, reduction_to_constant
 
 PAPER_REDUCTION = 0.5571  # discomfort of the IL policy against the rule (Section V-C)
 
@@ -118,7 +119,11 @@ def report(result: dict) -> str:
         lowest = min(top, key=float)
         others = {d: e for d, e in top.items() if d != lowest}
         evidence = ", ".join(f"trained at {d}: {fmt(e, 3)}" for d, e in top.items())
-        holds = all(e["mean"] == 0 for e in others.values()) and top[lowest]["mean"] > 0
+        low = Estimate.from_dict(top[lowest])
+        if not all(e["mean"] == 0 for e in others.values()) or low.mean == 0:
+            holds = False
+        else:  # the low-density model's collisions must be larger than the noise
+            holds = "cannot tell" if math.isnan(low.lo) else "reproduced" if low.lo > 0 else "not shown"
         lines.append(claim(f"only the model trained at low density collides (model alone, at {result['densities'][-1]:g}).",
                            holds, f"collision ratio {evidence}."))
     if result["failed"]:
