@@ -32,6 +32,7 @@ from common.codec import CodecError, RejectCounter, decode_experiences, encode, 
 from common.config import STRATEGY_NAMES, DUCFConfig
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
                              ExperienceBatch, GlobalModel, LocalUpdate, RoundStart, Threshold)
+from common.model_file import load_checked
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
@@ -97,8 +98,6 @@ class EdgeTrainer:
         self._last_lookup = -RUN_LOOKUP_EVERY_S
 
     def start_from_file(self, path: str) -> None:
-        from common.model_file import load_checked
-
         self.trainer.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
         event(log, "model_loaded", path=str(path))
 

@@ -146,9 +146,9 @@ class VehicleInteractor:
         problem = None
         taken = False
         with self._lock:
-            if problem is None and self.model_source is not None and msg.version > self.global_version + self.cfg.limits.max_version_step:
+            if self.model_source is not None and msg.version > self.global_version + self.cfg.limits.max_version_step:
                 problem = "version_out_of_step"
-            if problem is None and (msg.version > self.global_version or self.policy is None):
+            elif msg.version > self.global_version or self.policy is None:
                 self.policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
                 self.global_version, self.model_source, taken = msg.version, "global", True
         if problem is not None:

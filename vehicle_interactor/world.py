@@ -89,7 +89,6 @@ class World:
         self.tally = Tally.zeros(b)
         self.step_index = 0
         self.vehicle_steps = 0
-        self.model_share = 1.0
         self.shield_stats = [0, 0, 0]  # mode dagger: model-driven vehicle steps, all vehicle steps, shield take-overs
         self.trajectory: list[np.ndarray] | None = [] if record_trajectory else None
         self.vehicle_log: list[tuple] | None = [] if record_trajectory else None
@@ -113,15 +112,14 @@ class World:
             raise ValueError(f"mode {mode!r} needs a model")
         now = self.time
         self._admit_arrivals(now)
-        self.model_share = model_share
         if self.engine == "compiled":
-            return self._step_compiled(now, mode, model, want_experience)
+            return self._step_compiled(now, mode, model, want_experience, model_share)
         self._enter_vehicles(now)
         k = self.fleet.used_slots()
         experience = None
         fleet = self.fleet.view(k)
         if k:
-            experience = self._act(fleet, now, mode, model, want_experience)
+            experience = self._act(fleet, now, mode, model, want_experience, model_share)
         self.step_index += 1
         if k:
             self._collide_and_exit(fleet, self.time)
@@ -214,7 +212,8 @@ class World:
         self.queued -= bs.size
         count_entries(self.tally, np.bincount(bs, minlength=self.batch))
 
-    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool) -> StepExperience | None:
+    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool,
+             model_share: float) -> StepExperience | None:
         w, r = self.world, self.rule
         needs_state = want_experience or mode != "rule"
         view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter)  # the rule and the state both read it
@@ -242,7 +241,7 @@ class World:
         action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
         if mode == "dagger":
             action = action.copy()
-            action[active] = self._dagger(fleet, np.nonzero(active), now, a_model[active], a_rule[active])
+            action[active] = self._dagger(fleet, np.nonzero(active), now, a_model[active], a_rule[active], model_share)
         position, velocity, acceleration, command = kinematics(fleet.position, fleet.velocity, action, w)
         jerk = jerk_squared(acceleration, fleet.acceleration, w.dt)
         for name, value in (
@@ -257,10 +256,10 @@ class World:
         self.vehicle_steps += int(active.sum())
         return experience
 
-    def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray) -> np.ndarray:
+    def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray, share: float) -> np.ndarray:
         """Mode dagger's action per ego: the model's for its share of vehicles, unless the shield takes over."""
         self.shield_stats[1] += a_model.size
-        driven = model_driven(fleet.vehicle_id[egos], self.model_share)
+        driven = model_driven(fleet.vehicle_id[egos], share)
         breaks = None
         if self.config.learning.shield:
             lead_gap, lead_v = own_lane_leader(fleet, egos)
@@ -293,7 +292,8 @@ class World:
             fleet.plan_time[exiting] = np.nan
 
     # ------------------------------------------------------------------ the compiled engine
-    def _step_compiled(self, now: float, mode: str, model: Model | None, want_experience: bool) -> StepExperience | None:
+    def _step_compiled(self, now: float, mode: str, model: Model | None, want_experience: bool,
+                       model_share: float) -> StepExperience | None:
         """The same step as above through `kernels`: entry, then observe (state, rule), the model, advance."""
         if self.queued:
             self._enter_compiled(now)
@@ -320,7 +320,7 @@ class World:
             a_model = np.zeros(a_rule.shape)
         action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
         if mode == "dagger":
-            action = self._dagger(f, (egos[0], egos[1], egos[2]), now, a_model, a_rule)
+            action = self._dagger(f, (egos[0], egos[1], egos[2]), now, a_model, a_rule, model_share)
         action = np.ascontiguousarray(action, dtype=float)
         t, later = self.tally, self.time
         self.kernels.advance(
