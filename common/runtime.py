@@ -19,6 +19,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from common.config import ConfigError, DUCFConfig, load_config, split_override
+from common.health import start_health_writer
 
 # Exit codes that mean something to an operator or a supervisor.
 EXIT_OK = 0
@@ -262,10 +263,12 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     code = EXIT_OK
     daemon = None
     stats_queryable = None
+    health = None
     try:
         daemon = build(session, stop)
         stop.on_forced_exit = lambda: write_json(stats, daemon.stats())
         stats_queryable = serve_stats(session, daemon)
+        health = start_health_writer(daemon.stats)
         daemon.run()
     except typer.Exit:
         raise
@@ -281,6 +284,8 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     finally:
         stop.exit_after_grace(code)  # closing a session has been seen to hang: never for longer than the grace
         stop.on_forced_exit = None
+        if health is not None:
+            health.close()
         if stats_queryable is not None:
             stats_queryable.undeclare()
         if daemon is not None:

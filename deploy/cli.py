@@ -1,21 +1,84 @@
-"""The `ducf` command: gathers each tier's commands into one typer app (the composition root)."""
+"""The `ducf` command: the composition root that gathers each tier's commands into one typer app.
+
+A subcommand's module is imported only when that subcommand runs (``LazyCommands``), so a daemon's start
+imports its own tier and ``common/`` and nothing else: ``ducf vehicle`` loads neither torch nor the
+experiments, and runs in an image that has neither. A command whose packages an installation lacks
+(``ducf trainer`` in the lean image: no torch) is left out of ``ducf --help`` and, when called anyway,
+says what is missing and exits 2.
+"""
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+from dataclasses import dataclass
+
+import click
 import typer
+from typer.core import TyperGroup
 
-from cloud_aggregator.cli import aggregator
-from deploy.chaos import chaos
-from deploy.commands import eval_, router, status, up
-from edge_trainer.cli import trainer
-from experiments.cli import experiment
-from vehicle_interactor.cli import vehicle
-from vehicle_interactor.sim_cli import sim
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="DUCF: density-aware federated imitation learning over Zenoh.")
-for command in (up, sim, vehicle, trainer, aggregator, router, status, chaos, experiment):
-    app.command()(command)
-app.command("eval")(eval_)
+@dataclass(frozen=True)
+class CommandSpec:
+    """Where a subcommand lives and what it needs installed (top-level modules, checked without importing)."""
+
+    module: str
+    attr: str
+    needs: tuple[str, ...] = ()
+
+    def missing(self) -> list[str]:
+        return [name for name in (self.module.split(".")[0], *self.needs) if importlib.util.find_spec(name) is None]
+
+
+#: every subcommand, in the order ``ducf --help`` lists them
+COMMANDS: dict[str, CommandSpec] = {
+    "up": CommandSpec("deploy.commands", "up", ("edge_trainer", "cloud_aggregator", "vehicle_interactor", "torch")),
+    "sim": CommandSpec("vehicle_interactor.sim_cli", "sim"),
+    "vehicle": CommandSpec("vehicle_interactor.cli", "vehicle"),
+    "trainer": CommandSpec("edge_trainer.cli", "trainer", ("torch",)),
+    "aggregator": CommandSpec("cloud_aggregator.cli", "aggregator"),
+    "router": CommandSpec("deploy.commands", "router"),
+    "status": CommandSpec("deploy.commands", "status"),
+    "health": CommandSpec("deploy.health", "health"),
+    "chaos": CommandSpec("deploy.chaos", "chaos"),
+    "experiment": CommandSpec("experiments.cli", "experiment", ("edge_trainer", "torch", "matplotlib")),
+    "eval": CommandSpec("deploy.commands", "eval_", ("vehicle_interactor",)),
+}
+
+
+def _missing_command(name: str, missing: list[str]) -> click.Command:
+    """Stands in for a command this installation cannot run: one line saying why, exit 2."""
+
+    def refuse() -> None:
+        typer.echo(f"ducf {name} needs {', '.join(missing)}, which this installation lacks "
+                   f"(the lean image has no trainer: use the trainer image, or `pip install ducf` in full)", err=True)
+        raise typer.Exit(2)
+
+    return click.Command(name, callback=refuse, hidden=True, add_help_option=False,
+                         context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+
+
+class LazyCommands(TyperGroup):
+    """A typer group whose subcommands are imported on first use (see the module docstring)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [name for name, spec in COMMANDS.items() if not spec.missing()]
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        spec = COMMANDS.get(cmd_name)
+        if spec is None:
+            return None
+        missing = spec.missing()
+        if missing:
+            return _missing_command(cmd_name, missing)
+        function = getattr(importlib.import_module(spec.module), spec.attr)
+        single = typer.Typer(add_completion=False)
+        single.command(cmd_name)(function)
+        return typer.main.get_command(single)
+
+
+app = typer.Typer(cls=LazyCommands, add_completion=False, no_args_is_help=True,
+                  help="DUCF: density-aware federated imitation learning over Zenoh.")
 
 
 @app.callback()

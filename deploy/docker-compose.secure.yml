@@ -12,14 +12,17 @@
 # the router: router.pem/router.key, SAN zenohd). A compromised vehicle container therefore holds
 # no key that could speak for a trainer or the aggregator. Set $DUCF_CERTS to use another directory.
 # The commands are those of docker-compose.yml plus the three [zenoh] TLS settings
-# (common/config.py ZenohParams); tests/unit/test_deploy_files.py checks that they stay so.
+# (common/config.py ZenohParams); tests/unit/test_deploy_files.py checks that they stay so. The health
+# checks are docker-compose.yml's: `ducf health` reads the daemon's own health file, so it needs no
+# certificate and no right on the router.
 # The ACL (who may put, subscribe, query, serve and declare liveliness on which keys) is generated
 # by deploy/secure_profile.py; see its docstring.
 #
 # One router: the secured profile is not (yet) edge/cloud. Every DUCF service, the sites' included,
 # connects to the cloud router `zenohd` over TLS, and the plain site routers zenohd-A … zenohd-D of
 # docker-compose.yml are put in a profile nobody enables, so they do not start (nothing depends on
-# them). Securing site routers would need a certificate and an ACL per site router and mTLS between
+# them), and the site services depend on the cloud router instead (`!override` replaces the plain
+# file's depends_on). Securing site routers would need a certificate and an ACL per site router and mTLS between
 # routers; see deploy/README.md.
 
 services:
@@ -45,110 +48,107 @@ services:
       - ${DUCF_CERTS:-./certs}/aggregator.key:/certs/aggregator.key:ro
     command: ["ducf", "aggregator", "--log-json", "--set", "federation.checkpoint_dir=/data/checkpoints", "--set", "federation.expected_trainers=4", "--set", "federation.linger=true",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/aggregator.pem", "--set", "zenoh.tls_key=/certs/aggregator.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "aggregator/cloud", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/aggregator.pem", "--set", "zenoh.tls_key=/certs/aggregator.key"]
 
   trainer-A:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-A.pem:/certs/trainer-A.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-A.key:/certs/trainer-A.key:ro
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-A.pem", "--set", "zenoh.tls_key=/certs/trainer-A.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/A", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-A.pem", "--set", "zenoh.tls_key=/certs/trainer-A.key"]
 
   vehicle-A:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-A.pem:/certs/vehicle-A.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-A.key:/certs/vehicle-A.key:ro
     command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-A.pem", "--set", "zenoh.tls_key=/certs/vehicle-A.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "vehicle/A", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-A.pem", "--set", "zenoh.tls_key=/certs/vehicle-A.key"]
 
   trainer-B:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-B.pem:/certs/trainer-B.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-B.key:/certs/trainer-B.key:ro
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-B.pem", "--set", "zenoh.tls_key=/certs/trainer-B.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/B", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-B.pem", "--set", "zenoh.tls_key=/certs/trainer-B.key"]
 
   vehicle-B:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-B.pem:/certs/vehicle-B.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-B.key:/certs/vehicle-B.key:ro
     command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-B.pem", "--set", "zenoh.tls_key=/certs/vehicle-B.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "vehicle/B", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-B.pem", "--set", "zenoh.tls_key=/certs/vehicle-B.key"]
 
   trainer-C:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-C.pem:/certs/trainer-C.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-C.key:/certs/trainer-C.key:ro
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-C.pem", "--set", "zenoh.tls_key=/certs/trainer-C.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/C", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-C.pem", "--set", "zenoh.tls_key=/certs/trainer-C.key"]
 
   vehicle-C:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-C.pem:/certs/vehicle-C.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-C.key:/certs/vehicle-C.key:ro
     command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-C.pem", "--set", "zenoh.tls_key=/certs/vehicle-C.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "vehicle/C", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-C.pem", "--set", "zenoh.tls_key=/certs/vehicle-C.key"]
 
   trainer-D:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-D.pem:/certs/trainer-D.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-D.key:/certs/trainer-D.key:ro
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json", "--set", "store.path=/data/experience",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-D.pem", "--set", "zenoh.tls_key=/certs/trainer-D.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "trainer/D", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-D.pem", "--set", "zenoh.tls_key=/certs/trainer-D.key"]
 
   vehicle-D:
     environment:
       DUCF_CONNECT: tls/zenohd:7447
+    depends_on: !override
+      zenohd:
+        condition: service_healthy
     volumes:
       - ${DUCF_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-D.pem:/certs/vehicle-D.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-D.key:/certs/vehicle-D.key:ro
     command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-D.pem", "--set", "zenoh.tls_key=/certs/vehicle-D.key"]
-    healthcheck:
-      test: ["CMD", "ducf", "status", "--connect", "tls/zenohd:7447", "--expect", "vehicle/D", "--timeout", "5",
-             "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-D.pem", "--set", "zenoh.tls_key=/certs/vehicle-D.key"]

@@ -5,7 +5,7 @@
 # site's experience stays on its site router and only updates, rounds and models cross to the cloud.
 # (`ducf up --topology edge-cloud` runs the same shape on one machine and measures each link.)
 #
-#   docker compose -f deploy/docker-compose.yml up -d --build
+#   docker compose -f deploy/docker-compose.yml up -d --build --wait   # returns once every service is healthy
 #   docker compose -f deploy/docker-compose.yml ps                 # health of every service
 #   docker compose -f deploy/docker-compose.yml logs -f aggregator # one JSON object per log line
 #   ducf status --connect tcp/127.0.0.1:7447                       # from the host (loopback only): every site's nodes
@@ -23,20 +23,39 @@
 # State. Each trainer's experience store (store.path) is on its own named volume, the aggregator's
 # checkpoints (federation.checkpoint_dir) on another: `docker compose down` keeps them, and a
 # restarted service resumes from them; `down -v` deletes them.
-# Start order does not matter: every daemon waits for its router and retries, and a site router
-# retries the cloud router until it is up.
+# Images. Two, built once each from deploy/Dockerfile: ducf-lean:local (no torch) for the vehicle
+# interactors and the aggregator, ducf-trainer:local for the trainers. Only one service per image
+# carries the `build:` section (the aggregator, trainer-A); the others name the image.
+# Health. `ducf health` reads the daemon's own health file (common/health.py): a trainer is healthy
+# when it takes part in the aggregator's run, a vehicle interactor when it drives a model, the
+# aggregator when it holds its run id. Every daemon waits for its router and retries, so start order
+# is only a matter of speed: the DUCF services start once their router accepts connections, and
+# `up --wait` returns when the federation is really up.
 
 name: ducf
 
-x-ducf: &ducf
-  image: ducf:local
-  build:
-    context: ..
-    dockerfile: deploy/Dockerfile
+x-lean: &lean
+  image: ducf-lean:local
+  pull_policy: never          # built here (the aggregator's build section), never pulled
   restart: unless-stopped
   init: true
   # SIGTERM first: trainers write their store and the aggregator its checkpoint before they exit.
   stop_grace_period: 30s
+
+x-trainer: &trainer
+  <<: *lean
+  image: ducf-trainer:local
+  pull_policy: never          # built by trainer-A's build section
+
+x-build-lean: &build-lean
+  context: ..
+  dockerfile: deploy/Dockerfile
+  target: lean
+
+x-build-trainer: &build-trainer
+  context: ..
+  dockerfile: deploy/Dockerfile
+  target: trainer
 
 # Every router: the official image (the eclipse-zenoh Python package's version) with our config.
 # zenohd turns its admin space (@/**: sessions, links, metrics) on read-only whatever the config
@@ -50,19 +69,22 @@ x-router: &router
   volumes:
     - ./zenohd.json5:/etc/zenoh/zenohd.json5:ro
   healthcheck:
-    # The router image has no Python: a TCP connect with busybox nc.
+    # A TCP connect with nc: the router accepts sessions.
     test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
-    interval: 10s
+    interval: 5s
     timeout: 5s
     retries: 3
     start_period: 5s
 
-# `ducf status --expect ROLE/ID` exits 0 when that node's liveliness token is present.
+# `ducf health` exits 0 when the daemon's health file is fresh and it is ready for its role. A trainer
+# joins the run once the aggregator has its quorum, a vehicle drives a model once its trainer has
+# trained: start_period covers that.
 x-healthcheck: &healthcheck
-  interval: 30s
-  timeout: 20s
+  test: ["CMD", "ducf", "health"]
+  interval: 5s
+  timeout: 10s
   retries: 3
-  start_period: 60s
+  start_period: 240s
 
 services:
   # ---- the cloud: its router (every site router connects here) and the aggregator
@@ -73,7 +95,8 @@ services:
       - "127.0.0.1:7447:7447"      # for `ducf status` and tools on the host only
 
   aggregator:
-    <<: *ducf
+    <<: *lean
+    build: *build-lean
     command: ["ducf", "aggregator", "--log-json",
               "--set", "federation.checkpoint_dir=/data/checkpoints",
               "--set", "federation.expected_trainers=4", "--set", "federation.linger=true"]
@@ -82,16 +105,11 @@ services:
       DUCF_CONFIG: /config/ducf.toml
     depends_on:
       zenohd:
-        condition: service_started
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - checkpoints:/data/checkpoints
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd:7447", "--expect", "aggregator/cloud", "--timeout", "5"]
-
-  # Each site's trainer and vehicle connect to their site router (DUCF_CONNECT) but do not depend on
-  # it: the secured profile turns the site routers off and connects them to the cloud router instead.
+    healthcheck: *healthcheck
 
   # ---- intersection A: 300 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-A:
@@ -99,30 +117,33 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
 
   trainer-A:
-    <<: *ducf
+    <<: *trainer
+    build: *build-trainer
     environment:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
               "--set", "store.path=/data/experience"]
+    depends_on:
+      zenohd-A:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-A:/data/experience
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-A:7447", "--expect", "trainer/A", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   vehicle-A:
-    <<: *ducf
+    <<: *lean
     environment:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json"]
+    depends_on:
+      zenohd-A:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-A:7447", "--expect", "vehicle/A", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   # ---- intersection B: 900 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-B:
@@ -130,30 +151,32 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
 
   trainer-B:
-    <<: *ducf
+    <<: *trainer
     environment:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
               "--set", "store.path=/data/experience"]
+    depends_on:
+      zenohd-B:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-B:/data/experience
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-B:7447", "--expect", "trainer/B", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   vehicle-B:
-    <<: *ducf
+    <<: *lean
     environment:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json"]
+    depends_on:
+      zenohd-B:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-B:7447", "--expect", "vehicle/B", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   # ---- intersection C: 1500 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-C:
@@ -161,30 +184,32 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
 
   trainer-C:
-    <<: *ducf
+    <<: *trainer
     environment:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
               "--set", "store.path=/data/experience"]
+    depends_on:
+      zenohd-C:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-C:/data/experience
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-C:7447", "--expect", "trainer/C", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   vehicle-C:
-    <<: *ducf
+    <<: *lean
     environment:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json"]
+    depends_on:
+      zenohd-C:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-C:7447", "--expect", "vehicle/C", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   # ---- intersection D: 2100 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-D:
@@ -192,30 +217,32 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
 
   trainer-D:
-    <<: *ducf
+    <<: *trainer
     environment:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
               "--set", "store.path=/data/experience"]
+    depends_on:
+      zenohd-D:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-D:/data/experience
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-D:7447", "--expect", "trainer/D", "--timeout", "5"]
+    healthcheck: *healthcheck
 
   vehicle-D:
-    <<: *ducf
+    <<: *lean
     environment:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json"]
+    depends_on:
+      zenohd-D:
+        condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "ducf", "status", "--connect", "tcp/zenohd-D:7447", "--expect", "vehicle/D", "--timeout", "5"]
+    healthcheck: *healthcheck
 
 volumes:
   checkpoints:

@@ -69,6 +69,7 @@ class EdgeTrainer:
         self.global_version = meta("global_version", 0, count_ok)  # of the global model our weights start from
         self.last_round = meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= 2**40)
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
+        self.in_run = False  # since this process started, a round start of our run was accepted (health)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log)
         # form-checked experiences waiting for drain_inbox: one vehicle id per record, records as bytes blobs
@@ -197,6 +198,7 @@ class EdgeTrainer:
                          else msg.round > self.last_round or (redo_ok and msg.round == self.last_round))
                 if fresh:
                     self.pending_round = msg
+                self.in_run = True
         if problem is not None:
             self.rejects.refuse("round_start", problem, f"round={msg.round}")
 
@@ -435,6 +437,7 @@ class EdgeTrainer:
             "updates": list(self.updates_sent),
             "vehicle_counts": self.vehicle_counts,
             "run_id": self.run_id,
+            "in_run": self.in_run,
             "rejected": self.rejects.snapshot(),
             "quarantined": dict(self.store.quarantined),
         }

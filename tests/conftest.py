@@ -1,6 +1,7 @@
 """Test-wide settings: hypothesis without per-example deadlines (CI machines are shared and noisy), and
 the world's compiled kernels built before any test starts daemons."""
 
+import pytest
 from hypothesis import settings
 
 settings.register_profile("ducf", deadline=None, print_blob=True)
@@ -14,3 +15,12 @@ def pytest_sessionstart(session):
     from vehicle_interactor.world import World
 
     World(load_config(), [2100.0]).run(3.0)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Keep each phase's report on the test item (``item.rep_call``), so a fixture can see in its teardown
+    whether the test failed (the compose tests then attach every service's logs)."""
+    outcome = yield
+    report = outcome.get_result()
+    setattr(item, f"rep_{report.when}", report)

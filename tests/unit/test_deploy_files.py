@@ -35,8 +35,17 @@ def router_of(service: str) -> str:
     return f"zenohd-{service.split('-', 1)[1]}" if "-" in service else CLOUD_ROUTER
 
 
+class ComposeLoader(yaml.SafeLoader):
+    """YAML with compose's merge tags: ``!override`` and ``!reset`` replace what the base file says."""
+
+
+ComposeLoader.add_constructor("!override", lambda loader, node: loader.construct_mapping(node, deep=True)
+                              if isinstance(node, yaml.MappingNode) else loader.construct_sequence(node, deep=True))
+ComposeLoader.add_constructor("!reset", lambda loader, node: None)
+
+
 def load_compose(path: Path = COMPOSE) -> dict:
-    return yaml.safe_load(path.read_text())
+    return yaml.load(path.read_text(), Loader=ComposeLoader)
 
 
 def compose_commands(path: Path = COMPOSE) -> dict[str, list[str]]:
@@ -116,19 +125,40 @@ def test_site_routers_connect_to_the_cloud_router():
         assert not services[name].get("ports"), f"{name}: only the cloud router is published on the host"
 
 
-def test_ducf_services_share_image_environment_and_config():
+LEAN_IMAGE, TRAINER_IMAGE = "ducf-lean:local", "ducf-trainer:local"
+
+
+def image_of(service: str) -> str:
+    return TRAINER_IMAGE if service.startswith("trainer-") else LEAN_IMAGE
+
+
+def test_two_images_each_built_by_one_service():
+    """The lean image (no torch) for vehicles and the aggregator, the trainer image for trainers; one
+    service per image builds it, the others only name it and never pull it (no registry has it)."""
     services = load_compose()["services"]
-    images = {services[name]["image"] for name in DUCF_SERVICES}
-    assert len(images) == 1, f"one image for all tiers, got {images}"
+    builders = {}
     for name in DUCF_SERVICES:
         s = services[name]
-        assert s["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}, name
+        assert s["image"] == image_of(name), name
+        assert s.get("pull_policy") == "never", name
+        if "build" in s:
+            assert s["image"] not in builders, f"{s['image']} is built by {builders.get(s['image'])} and {name}"
+            builders[s["image"]] = name
+            target = "trainer" if s["image"] == TRAINER_IMAGE else "lean"
+            assert s["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile", "target": target}, name
+    assert set(builders) == {LEAN_IMAGE, TRAINER_IMAGE}
+    stages = re.findall(r"^FROM \S+ AS (\w+)$", (DEPLOY / "Dockerfile").read_text(), flags=re.M)
+    assert stages == ["base", "lean", "trainer"]
+
+
+def test_ducf_services_share_environment_config_and_start_after_their_router():
+    services = load_compose()["services"]
+    for name in DUCF_SERVICES:
+        s = services[name]
         assert s["environment"]["DUCF_CONNECT"] == f"tcp/{router_of(name)}:7447", name
         assert s["environment"]["DUCF_CONFIG"] == "/config/ducf.toml", name
         assert mounts(s)["/config/ducf.toml"] == "${DUCF_TOML:-./ducf.toml}", name
-        # a dependency on a site router would stop the secured profile (which turns them off) from starting
-        assert set(s.get("depends_on", {})) <= {CLOUD_ROUTER}, name
-    assert CLOUD_ROUTER in services["aggregator"]["depends_on"]
+        assert s["depends_on"] == {router_of(name): {"condition": "service_healthy"}}, name
 
 
 def test_commands_run_each_tier_with_its_intersection_and_density():
@@ -158,19 +188,16 @@ def test_state_lives_on_named_volumes():
     assert len(set(used)) == len(used), f"each trainer and the aggregator need a volume of their own: {used}"
 
 
-def test_healthchecks_expect_each_services_liveliness_token():
+def test_healthchecks_read_each_daemons_health_file():
     checks = compose_healthchecks()
     assert set(checks) == DUCF_SERVICES
-    role_of = {"aggregator": keys.ROLE_CA, "trainer": keys.ROLE_ET, "vehicle": keys.ROLE_VI}
+    services = load_compose()["services"]
     for name, argv in checks.items():
-        assert argv[:2] == ["ducf", "status"]
-        assert option(argv, "--connect") == f"tcp/{router_of(name)}:7447", f"{name}: ask the router it connects to"
-        assert float(option(argv, "--timeout")) > 0
-        role, _, node = option(argv, "--expect").partition("/")
-        assert role == role_of[name.split("-")[0]], name
-        keys.alive(role, node)  # a well-formed liveliness key
-        if name != "aggregator":
-            assert node == name.split("-")[1]
+        assert argv == ["ducf", "health"], name
+        hc = services[name]["healthcheck"]
+        assert hc["start_period"] and hc["retries"] >= 1, name
+    # the images set DUCF_HEALTH_FILE, which the daemons write and `ducf health` reads
+    assert "DUCF_HEALTH_FILE=/tmp/ducf-health.json" in (DEPLOY / "Dockerfile").read_text()
 
 
 def test_compose_commands_are_argv_lists():
@@ -181,17 +208,15 @@ def test_compose_commands_are_argv_lists():
 
 # ---------------------------------------------------------------------- docker-compose.secure.yml
 
-def test_secure_override_adds_tls_to_every_command_and_healthcheck():
+def test_secure_override_adds_tls_to_every_command():
     base, secure = load_compose()["services"], load_compose(SECURE_COMPOSE)["services"]
     assert set(secure) == set(base)
     base_cmds, secure_cmds = compose_commands(), compose_commands(SECURE_COMPOSE)
-    base_checks, secure_checks = compose_healthchecks(), compose_healthchecks(SECURE_COMPOSE)
+    assert compose_healthchecks(SECURE_COMPOSE) == {}, "the health file needs no TLS: keep the base health checks"
     for name in DUCF_SERVICES:
         tls = [a for o in sp.client_overrides(sp.CONTAINER_CERT_DIR, name) for a in ("--set", o)]
         assert secure_cmds[name] == base_cmds[name] + tls, f"{name}: the secure command drifted from the base one"
         # single-router: every service, a site's too, connects to the cloud router over TLS
-        expected_check = [a if a != f"tcp/{router_of(name)}:7447" else "tls/zenohd:7447" for a in base_checks[name]] + tls
-        assert secure_checks[name] == expected_check, name
         assert secure[name]["environment"]["DUCF_CONNECT"] == "tls/zenohd:7447"
         certs = mounts(secure[name])
         assert set(certs) == {f"/certs/{f}" for f in ("ca.pem", f"{name}.pem", f"{name}.key")}, \
@@ -205,9 +230,13 @@ def test_secure_override_turns_the_plain_site_routers_off():
     base, secure = load_compose()["services"], load_compose(SECURE_COMPOSE)["services"]
     for name in SITE_ROUTERS:
         assert secure[name].get("profiles"), f"{name} would run, plain, under the secured profile"
+    raw = SECURE_COMPOSE.read_text()
     for name in DUCF_SERVICES:
-        deps = {*base[name].get("depends_on", {}), *secure[name].get("depends_on", {})}
+        # the override's depends_on replaces (!override) the base file's, which names the site router
+        deps = set(secure[name]["depends_on"]) if name != "aggregator" else set(base[name]["depends_on"])
         assert not deps & SITE_ROUTERS, name
+        if name != "aggregator":
+            assert re.search(rf"\n  {name}:\n(    .*\n)*?    depends_on: !override\n", raw), name
 
 
 def test_secure_override_switches_the_router_config():
@@ -328,14 +357,20 @@ def _dockerfile() -> list[str]:
 
 def test_dockerfile_base_and_what_it_copies():
     lines = _dockerfile()
-    assert "FROM python:3.11-slim" in lines
+    assert "FROM python:3.11-slim AS base" in lines and "FROM base AS lean" in lines and "FROM base AS trainer" in lines
+    lean = lines[lines.index("FROM base AS lean"): lines.index("FROM base AS trainer")]
+    assert not any(line.startswith("COPY") and ("edge_trainer" in line or "experiments" in line) for line in lean), \
+        "the lean image carries no trainer and no experiments"
     copies = [line for line in lines if line.startswith("COPY")]
     assert not any(re.match(r"COPY (\.|deploy/?) ", c) for c in copies), "never copy deploy/ whole: deploy/certs holds keys"
 
 
 def test_dockerfile_installs_with_the_readme_line():
-    runs = [line.removeprefix("RUN ").strip() for line in _dockerfile() if line.startswith("RUN pip install")]
+    """The trainer image, which has everything, installs the package with the README's line; the lean one
+    the same package without its dependencies (installed before, from pyproject.toml less torch)."""
+    runs = [line.removeprefix("RUN ").strip() for line in _dockerfile() if line.startswith("RUN pip install .")]
     assert len(runs) == 1, f"one pip install line in the Dockerfile, got {runs}"
+    assert any(line.startswith("RUN pip install --no-deps .") for line in _dockerfile())
     readme = ROOT / "README.md"
     if not readme.exists():
         pytest.skip("README.md does not exist yet: cannot compare its install line with the Dockerfile's")
@@ -383,5 +418,37 @@ def test_every_compose_command_is_a_valid_ducf_invocation(compose, tmp_path):
         assert result.returncode == 0, (name, result.stderr[-2000:])
         assert "dry_run" in result.stderr, name
     for name, argv in compose_healthchecks(compose).items():
-        result = subprocess.run([sys.executable, "-m", "deploy.cli", argv[1], "--help"], capture_output=True, text=True, timeout=60)
-        assert result.returncode == 0 and "--expect" in result.stdout, name
+        result = subprocess.run([sys.executable, "-m", "deploy.cli", *argv[1:], "--help"], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0 and "--max-age" in result.stdout, name
+
+
+def dockerignored(path: str, patterns: list[str]) -> bool:
+    """Whether .dockerignore's patterns leave ``path`` out of the build context (the last match wins)."""
+    import fnmatch
+
+    parts = path.split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    excluded = False
+    for p in patterns:
+        negate, pat = p.startswith("!"), p.lstrip("!").rstrip("/")
+        if pat.startswith("**/"):
+            hit = any(fnmatch.fnmatch(part, pat[3:]) for part in parts)
+        else:
+            hit = any(fnmatch.fnmatch(prefix, pat) for prefix in prefixes)
+        if hit:
+            excluded = not negate
+    return excluded
+
+
+def test_dockerignore_sends_only_what_the_images_copy():
+    patterns = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")]
+    for secret_or_bulk in ("deploy/certs/ca.key", "deploy/certs/trainer-A.key", ".venv/bin/python", "venv/lib/x.so", "runs/up/A.sqlite",
+                           ".git/config", "tests/unit/test_codec.py", "docs/figures/fl_perf.png", "common/__pycache__/codec.cpython-311.pyc"):
+        assert dockerignored(secret_or_bulk, patterns), f"{secret_or_bulk} would be sent to the Docker daemon"
+    for needed in ("pyproject.toml", "README.md", "common/codec.py", "vehicle_interactor/world.py", "edge_trainer/store.py",
+                   "cloud_aggregator/daemon.py", "experiments/cli.py", "deploy/cli.py"):
+        assert not dockerignored(needed, patterns), f"{needed} is copied by deploy/Dockerfile but left out of the context"
+    copied = re.findall(r"^COPY (\S+)", (DEPLOY / "Dockerfile").read_text(), flags=re.M)
+    for source in copied:
+        probe = source.replace("*", "x") if "*" in source else (source.rstrip("/") + "/__init__.py" if source.endswith("/") else source)
+        assert not dockerignored(probe, patterns), f"COPY {source}: left out of the context by .dockerignore"

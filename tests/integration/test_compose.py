@@ -1,0 +1,296 @@
+"""The compose deployment on a real Docker engine, run with the commands the README and deploy/README give.
+
+One plain deployment walks through a user's life with it (each step a test, in order): `up -d --build
+--wait` returns with every service healthy; the lean image is lean and runs every command it ships;
+a trainer's and a vehicle interactor's processes are killed with SIGKILL mid-run and Docker restarts
+them without losing acknowledged experience; every round completes; `down` then `up` resumes the
+aggregator from its checkpoint (same run id, no round repeated); `down -v` removes the state. Then the
+secured profile trains over mutual TLS and refuses a client without a certificate.
+
+The tests use their own compose project name (COMPOSE_PROJECT_NAME), so a user's `ducf` deployment on
+the same engine is left alone. Where no Docker engine answers they skip, saying so, unless
+DUCF_REQUIRE_DOCKER=1 (CI) makes that a failure. On a failure the report carries every service's logs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PLAIN = ["-f", "deploy/docker-compose.yml"]
+SECURE = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.secure.yml"]
+ROUNDS = 6  # plain deployment; enough rounds to kill processes mid-run
+SECURE_ROUNDS = 3
+LEAN_GOAL_BYTES = 500 * 10**6
+SITES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
+UP_TIMEOUT_S = 1500  # a first build downloads torch with its CUDA libraries
+
+pytestmark = [pytest.mark.docker, pytest.mark.integration]
+
+
+def docker_available() -> str | None:
+    """None when a Docker engine with the compose plugin answers; else why not."""
+    if shutil.which("docker") is None:
+        return "no docker command"
+    for argv in (["docker", "info"], ["docker", "compose", "version"]):
+        try:
+            r = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+        except subprocess.TimeoutExpired:
+            return f"`{' '.join(argv)}` hung"
+        if r.returncode != 0:
+            return f"`{' '.join(argv)}` failed: {(r.stderr or r.stdout).strip()[-300:]}"
+    return None
+
+
+class Deployment:
+    """`docker compose` with the README's file arguments, a test project name and a test TOML."""
+
+    def __init__(self, files: list[str], env: dict[str, str]):
+        self.files, self.env = files, env
+
+    def compose(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+        r = subprocess.run(["docker", "compose", *self.files, *args], cwd=ROOT, env=self.env, capture_output=True, text=True,
+                           timeout=timeout)
+        if check and r.returncode != 0:
+            raise AssertionError(f"docker compose {' '.join(args)} exited {r.returncode}:\n{r.stdout[-3000:]}\n{r.stderr[-5000:]}")
+        return r
+
+    def logs(self) -> str:
+        return self.compose("logs", "--no-color", "--tail", "150", timeout=120, check=False).stdout
+
+    def container(self, service: str) -> str:
+        return self.compose("ps", "-q", service).stdout.strip()
+
+    def inspect(self, service: str, fmt: str) -> str:
+        return subprocess.run(["docker", "inspect", "-f", fmt, self.container(service)], capture_output=True, text=True,
+                              timeout=30, check=True).stdout.strip()
+
+    def health_file(self, service: str) -> dict | None:
+        """The daemon's own counters (its health file), or None while it is not running."""
+        r = self.compose("exec", "-T", service, "cat", "/tmp/ducf-health.json", check=False, timeout=60)
+        try:
+            return json.loads(r.stdout) if r.returncode == 0 else None
+        except ValueError:
+            return None
+
+    def states(self) -> dict[str, dict]:
+        out = self.compose("ps", "--all", "--format", "json").stdout
+        rows = [json.loads(line) for line in out.splitlines() if line.strip()] if not out.lstrip().startswith("[") else json.loads(out)
+        return {row["Service"]: row for row in rows}
+
+    def total_added(self, x: str) -> int | None:
+        code = ("import sqlite3; db = sqlite3.connect('file:/data/experience/%s.sqlite?mode=ro', uri=True, timeout=30); "
+                "row = db.execute(\"SELECT seq FROM sqlite_sequence WHERE name = 'experience'\").fetchone(); print(row[0] if row else 0)") % x
+        r = self.compose("exec", "-T", f"trainer-{x}", "python", "-c", code, check=False, timeout=60)
+        return int(r.stdout.strip()) if r.returncode == 0 and r.stdout.strip().isdigit() else None
+
+    def daemon_host_pid(self, service: str) -> int:
+        """The host pid of the `ducf` process in a service's container (the child of its init process)."""
+        init_pid = self.inspect(service, "{{.State.Pid}}")
+        children = subprocess.run(["pgrep", "-P", init_pid], capture_output=True, text=True, timeout=10).stdout.split()
+        assert children, f"{service}: no process under its init (pid {init_pid})"
+        return int(children[0])
+
+
+def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 2.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def aggregator_rounds(d: Deployment) -> int:
+    stats = d.health_file("aggregator") or {}
+    return int(stats.get("next_round", 0))
+
+
+@pytest.fixture(scope="module")
+def engine():
+    problem = docker_available()
+    if problem is not None:
+        if os.environ.get("DUCF_REQUIRE_DOCKER") == "1":
+            pytest.fail(f"DUCF_REQUIRE_DOCKER=1 but no Docker engine: {problem}")
+        pytest.skip(f"no Docker engine here ({problem}): run ../shared/bin/docker-setup.sh to run the compose tests")
+
+
+def make_env(tmp: Path, rounds: int, **extra: str) -> dict[str, str]:
+    toml = tmp / "ducf.toml"
+    toml.write_text(f"[federation]\nrounds = {rounds}\n")
+    return dict(os.environ, COMPOSE_PROJECT_NAME=f"ducftest{uuid.uuid4().hex[:6]}", DUCF_TOML=str(toml), **extra)
+
+
+@pytest.fixture(scope="module")
+def plain(engine, tmp_path_factory):
+    d = Deployment(PLAIN, make_env(tmp_path_factory.mktemp("compose"), ROUNDS))
+    yield d
+    d.compose("down", "-v", "--remove-orphans", timeout=300, check=False)
+
+
+@pytest.fixture(autouse=True)
+def logs_on_failure(request):
+    """Every service's logs in the report of a test that failed."""
+    yield
+    report = getattr(request.node, "rep_call", None)
+    if report is not None and report.failed:
+        for name in ("plain", "secure"):
+            if name in request.fixturenames:
+                print(f"==== docker compose logs ({name}) ====\n{request.getfixturevalue(name).logs()}")
+
+
+# ------------------------------------------------------------------------------------- plain profile
+
+def test_up_wait_returns_with_every_service_healthy(plain):
+    started = time.monotonic()
+    plain.compose("up", "-d", "--build", "--wait", "--wait-timeout", "600", timeout=UP_TIMEOUT_S)
+    print(f"up -d --build --wait: {time.monotonic() - started:.0f} s")
+    states = plain.states()
+    assert len(states) == 14, sorted(states)
+    for service, row in states.items():
+        assert row["State"] == "running" and row.get("Health") == "healthy", (service, row["State"], row.get("Health"))
+    # healthy means something: every trainer is in the aggregator's run, every vehicle drives a model
+    run_id = plain.health_file("aggregator")["run_id"]
+    for x in SITES:
+        trainer, vehicle = plain.health_file(f"trainer-{x}"), plain.health_file(f"vehicle-{x}")
+        assert trainer["in_run"] and trainer["run_id"] == run_id, x
+        assert vehicle["model_source"] in ("edge", "global"), x
+
+
+def test_each_image_is_built_once_and_the_lean_one_is_lean(plain):
+    sizes = {}
+    for image in ("ducf-lean:local", "ducf-trainer:local"):
+        out = subprocess.run(["docker", "image", "inspect", "-f", "{{.Size}}", image], capture_output=True, text=True, timeout=30, check=True)
+        sizes[image] = int(out.stdout.strip())
+    print(f"image sizes: {sizes}")
+    assert sizes["ducf-lean:local"] <= LEAN_GOAL_BYTES, f"lean image {sizes['ducf-lean:local'] / 1e6:.0f} MB > 500 MB"
+    containers = {service: plain.inspect(service, "{{.Image}}") for service in plain.states() if not service.startswith("zenohd")}
+    image_ids = {image: subprocess.run(["docker", "image", "inspect", "-f", "{{.Id}}", image], capture_output=True, text=True,
+                                       check=True).stdout.strip() for image in sizes}
+    for service, image_id in containers.items():
+        want = "ducf-trainer:local" if service.startswith("trainer-") else "ducf-lean:local"
+        assert image_id == image_ids[want], f"{service} runs {image_id}, not {want}"
+
+
+@pytest.mark.parametrize("image", ["ducf-lean:local", "ducf-trainer:local"])
+def test_every_image_runs_every_command_it_ships(engine, image):
+    def run(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["docker", "run", "--rm", "--network", "none", image, *argv], capture_output=True, text=True, timeout=180)
+
+    help_text = run("ducf", "--help")
+    assert help_text.returncode == 0, help_text.stderr
+    lean = image == "ducf-lean:local"
+    shipped = {"sim", "vehicle", "aggregator", "router", "status", "health", "chaos", "eval"} | (set() if lean else {"up", "trainer", "experiment"})
+    listed = {name for name in shipped | {"up", "trainer", "experiment"} if f" {name} " in help_text.stdout}
+    assert listed == shipped, f"{image} lists {sorted(listed)}"
+    # every shipped command starts (its module imports, its options parse) in one container
+    probe = "; ".join(f"ducf {name} --help > /dev/null || exit 1" for name in sorted(shipped))
+    r = run("sh", "-c", probe)
+    assert r.returncode == 0, r.stderr[-3000:]
+    if lean:
+        refused = run("ducf", "trainer", "--intersection", "A", "--density", "300")
+        assert refused.returncode == 2 and "torch" in refused.stderr, refused.stderr
+        no_torch = run("python", "-c", "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)")
+        assert no_torch.returncode == 0, "the lean image has torch"
+    else:
+        dry = subprocess.run(["docker", "run", "--rm", "--network", "none", "-e", "DUCF_DRY_RUN=1", image, "ducf", "trainer",
+                              "--intersection", "A", "--density", "300"], capture_output=True, text=True, timeout=180)
+        assert dry.returncode == 0 and "dry_run" in dry.stderr, dry.stderr[-2000:]
+
+
+def test_sigkilled_trainer_and_vehicle_are_restarted_and_lose_no_experience(plain):
+    wait_for(lambda: aggregator_rounds(plain) >= 1, 300, "round 0 to complete")
+    before = wait_for(lambda: plain.total_added("B"), 60, "trainer-B's store")
+    restarts = {s: int(plain.inspect(s, "{{.RestartCount}}")) for s in ("trainer-B", "vehicle-C")}
+    clock_before = plain.health_file("vehicle-C")["sim_clock"]
+    for service in ("trainer-B", "vehicle-C"):
+        os.kill(plain.daemon_host_pid(service), signal.SIGKILL)  # a crash, not `docker stop`
+    for service in restarts:
+        wait_for(lambda s=service: int(plain.inspect(s, "{{.RestartCount}}")) > restarts[s]
+                 and plain.inspect(s, "{{.State.Status}}") == "running", 120, f"Docker to restart {service}")
+    after = wait_for(lambda: plain.total_added("B"), 120, "trainer-B's store after the restart")
+    assert after >= before, f"trainer-B's store went from {before} to {after} experiences ever added"
+    trainer = wait_for(lambda: (plain.health_file("trainer-B") or {}).get("in_run") and plain.health_file("trainer-B"), 300,
+                       "trainer-B to rejoin the run")
+    assert trainer["stored"] >= 1
+    # the restarted vehicle interactor resumes its clock where its trainer's training stands, not at 0
+    vehicle = wait_for(lambda: plain.health_file("vehicle-C"), 120, "vehicle-C's health file")
+    assert vehicle["sim_clock"] > 0 and clock_before > 0
+    print(f"trainer-B: {before} -> {after} experiences ever added across the SIGKILL; restarts "
+          f"{ {s: plain.inspect(s, '{{.RestartCount}}') for s in restarts} }")
+
+
+def test_every_round_completes(plain):
+    wait_for(lambda: aggregator_rounds(plain) >= ROUNDS, 900, f"all {ROUNDS} rounds")
+    stats = plain.health_file("aggregator")
+    rounds = [r["round"] for r in stats["rounds"]]
+    assert sorted(set(rounds)) == list(range(ROUNDS)), rounds
+    status = subprocess.run(["ducf", "status", "--connect", "tcp/127.0.0.1:7447", "--json", "--timeout", "5"], capture_output=True,
+                            text=True, timeout=120)
+    assert status.returncode == 0, status.stderr
+    rows = json.loads(status.stdout)
+    assert {(r["role"], r["id"]) for r in rows} >= {("aggregator", "cloud"), *((role, x) for x in SITES for role in ("trainer", "vehicle"))}
+
+
+def test_down_then_up_resumes_from_the_checkpoint(plain):
+    before = plain.health_file("aggregator")
+    plain.compose("down", timeout=300)
+    assert not plain.states()
+    plain.compose("up", "-d", "--wait", "--wait-timeout", "600", timeout=900)
+    after = wait_for(lambda: plain.health_file("aggregator"), 120, "the aggregator's health file")
+    assert after["run_id"] == before["run_id"]
+    assert after["resumed_from"] == ROUNDS - 1 and after["next_round"] == ROUNDS
+    time.sleep(10)
+    assert plain.health_file("aggregator")["rounds"] == [], "a resumed aggregator repeated a round"
+    for x in SITES:
+        assert plain.health_file(f"trainer-{x}")["run_id"] == before["run_id"], x
+
+
+def test_down_v_removes_the_state(plain):
+    project = plain.env["COMPOSE_PROJECT_NAME"]
+    plain.compose("down", "-v", timeout=300)
+    left = subprocess.run(["docker", "volume", "ls", "-q", "--filter", f"label=com.docker.compose.project={project}"],
+                          capture_output=True, text=True, timeout=30, check=True).stdout.split()
+    assert left == [], left
+
+
+# ------------------------------------------------------------------------------------ secured profile
+
+@pytest.fixture(scope="module")
+def secure(engine, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("secure")
+    certs = tmp / "certs"
+    subprocess.run(["bash", "deploy/make_certs.sh", str(certs)], cwd=ROOT, check=True, capture_output=True, timeout=120)
+    d = Deployment(SECURE, make_env(tmp, SECURE_ROUNDS, DUCF_CERTS=str(certs)))
+    yield d
+    d.compose("down", "-v", "--remove-orphans", timeout=300, check=False)
+
+
+def test_secured_profile_trains_over_mutual_tls(secure):
+    secure.compose("up", "-d", "--build", "--wait", "--wait-timeout", "600", timeout=UP_TIMEOUT_S)
+    states = secure.states()
+    assert not any(s.startswith("zenohd-") for s in states), "the secured profile is single-router"
+    assert all(row.get("Health") == "healthy" for s, row in states.items()), {s: row.get("Health") for s, row in states.items()}
+    wait_for(lambda: aggregator_rounds(secure) >= SECURE_ROUNDS, 900, f"all {SECURE_ROUNDS} rounds over TLS")
+
+
+def test_secured_router_refuses_a_client_without_a_certificate(secure):
+    network = f"{secure.env['COMPOSE_PROJECT_NAME']}_default"
+    certs = secure.env["DUCF_CERTS"]
+    base = ["docker", "run", "--rm", "--network", network, "-v", f"{certs}/ca.pem:/certs/ca.pem:ro", "ducf-lean:local",
+            "ducf", "status", "--timeout", "5", "--expect", "aggregator/cloud"]
+    plain_tcp = subprocess.run(base + ["--connect", "tcp/zenohd:7447"], capture_output=True, text=True, timeout=120)
+    assert plain_tcp.returncode != 0, "the secured router accepted a plain TCP client"
+    no_cert = subprocess.run(base + ["--connect", "tls/zenohd:7447", "--set", "zenoh.tls_root_ca=/certs/ca.pem"],
+                             capture_output=True, text=True, timeout=120)
+    assert no_cert.returncode != 0, "the secured router accepted a TLS client without a certificate"
