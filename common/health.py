@@ -8,7 +8,8 @@ network and, on the secured profile, the ACL rather than the daemon. So a daemon
 stuck) and the daemon is *ready* for its role:
 
 - trainer: it takes part in the aggregator's run — since this process started it has accepted a
-  round start of the run it is in (``in_run``);
+  round start or a global model of the run it is in (``in_run``; after the last round only the
+  global model is left to say so);
 - vehicle: it drives a model (an edge model, the cloud's global model or a model file);
 - aggregator: it holds a run id (its checkpoint directory is readable and its session open).
 """
@@ -59,6 +60,8 @@ class HealthWriter:
 
     def __init__(self, path: str | Path, stats, every_s: float = WRITE_EVERY_S):
         self.path, self.stats, self.every_s = Path(path), stats, every_s
+        # which process wrote it: a restarted container's daemon has the same pid in its namespace
+        self.process = {"pid": os.getpid(), "started_at": time.time()}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="ducf-health", daemon=True)
         self._thread.start()
@@ -66,7 +69,7 @@ class HealthWriter:
     def _loop(self) -> None:
         while True:
             try:
-                write_atomically(self.path, self.stats())
+                write_atomically(self.path, {**self.stats(), **self.process})
             except Exception as exc:  # best effort: a failed write shows as a stale file
                 log.debug("health file not written: %s", exc)
             if self._stop.wait(self.every_s):
@@ -76,6 +79,17 @@ class HealthWriter:
         self._stop.set()
         try:
             self.path.unlink()  # a stopped daemon is not healthy
+        except OSError:
+            pass
+
+
+def clear_health_file() -> None:
+    """Remove what an earlier process left in ``$DUCF_HEALTH_FILE``: a container restarted after a crash
+    keeps its files, and the dead process's last word must not pass for this one's."""
+    path = os.environ.get(HEALTH_FILE_ENV)
+    if path:
+        try:
+            Path(path).unlink()
         except OSError:
             pass
 

@@ -13,7 +13,6 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 
-import click
 import typer
 from typer.core import TyperGroup
 
@@ -46,35 +45,39 @@ COMMANDS: dict[str, CommandSpec] = {
 }
 
 
-def _missing_command(name: str, missing: list[str]) -> click.Command:
+def _single(name: str, function, **settings):
+    """A typer function as the command object a group hands out (typer's own, whichever click it uses)."""
+    single = typer.Typer(add_completion=False)
+    single.command(name, **settings)(function)
+    return typer.main.get_command(single)
+
+
+def _missing_command(name: str, missing: list[str]):
     """Stands in for a command this installation cannot run: one line saying why, exit 2."""
 
-    def refuse() -> None:
+    def refuse(ctx: typer.Context) -> None:
         typer.echo(f"ducf {name} needs {', '.join(missing)}, which this installation lacks "
                    f"(the lean image has no trainer: use the trainer image, or `pip install ducf` in full)", err=True)
         raise typer.Exit(2)
 
-    return click.Command(name, callback=refuse, hidden=True, add_help_option=False,
-                         context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+    return _single(name, refuse, hidden=True, add_help_option=False,
+                   context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 
 
 class LazyCommands(TyperGroup):
     """A typer group whose subcommands are imported on first use (see the module docstring)."""
 
-    def list_commands(self, ctx: click.Context) -> list[str]:
+    def list_commands(self, ctx) -> list[str]:
         return [name for name, spec in COMMANDS.items() if not spec.missing()]
 
-    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+    def get_command(self, ctx, cmd_name: str):
         spec = COMMANDS.get(cmd_name)
         if spec is None:
             return None
         missing = spec.missing()
         if missing:
             return _missing_command(cmd_name, missing)
-        function = getattr(importlib.import_module(spec.module), spec.attr)
-        single = typer.Typer(add_completion=False)
-        single.command(cmd_name)(function)
-        return typer.main.get_command(single)
+        return _single(cmd_name, getattr(importlib.import_module(spec.module), spec.attr))
 
 
 app = typer.Typer(cls=LazyCommands, add_completion=False, no_args_is_help=True,

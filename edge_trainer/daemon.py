@@ -69,7 +69,7 @@ class EdgeTrainer:
         self.global_version = meta("global_version", 0, count_ok)  # of the global model our weights start from
         self.last_round = meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= 2**40)
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
-        self.in_run = False  # since this process started, a round start of our run was accepted (health)
+        self.in_run = False  # since this process started, a round start or global model of our run was accepted (health)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log)
         # form-checked experiences waiting for drain_inbox: one vehicle id per record, records as bytes blobs
@@ -218,6 +218,8 @@ class EdgeTrainer:
                 problem = "other_run"
             elif not msg.round <= self.last_round + self.cfg.limits.max_round_step:
                 problem = "round_out_of_step"
+            if problem is None:
+                self.in_run = True  # the aggregator's run is ours (after its last round, its model says so)
             if problem is None and msg.version > self.global_version:
                 self.pending_global = (msg, arrays)
         if problem is not None:

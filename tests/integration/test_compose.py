@@ -28,7 +28,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 PLAIN = ["-f", "deploy/docker-compose.yml"]
 SECURE = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.secure.yml"]
-ROUNDS = 6  # plain deployment; enough rounds to kill processes mid-run
+ROUNDS = 10  # the plain deployment's: the paper's and the README's; ~7 s each here, so the kills land mid-run
 SECURE_ROUNDS = 3
 LEAN_GOAL_BYTES = 500 * 10**6
 SITES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
@@ -167,6 +167,50 @@ def test_up_wait_returns_with_every_service_healthy(plain):
         assert vehicle["model_source"] in ("edge", "global"), x
 
 
+def test_sigkilled_trainer_and_vehicle_are_restarted_and_lose_no_experience(plain):
+    wait_for(lambda: aggregator_rounds(plain) >= 1, 300, "round 0 to complete")
+    before = wait_for(lambda: plain.total_added("B"), 60, "trainer-B's store")
+    killed_in_round = aggregator_rounds(plain)
+    assert killed_in_round < ROUNDS - 1, f"the run is nearly over (round {killed_in_round}): the kills would not be mid-run"
+    restarts = {s: int(plain.inspect(s, "{{.RestartCount}}")) for s in ("trainer-B", "vehicle-C")}
+    started = {s: plain.health_file(s)["started_at"] for s in restarts}
+    clock_before = plain.health_file("vehicle-C")["sim_clock"]
+    for service in ("trainer-B", "vehicle-C"):
+        os.kill(plain.daemon_host_pid(service), signal.SIGKILL)  # a crash, not `docker stop`
+    for service in restarts:
+        wait_for(lambda s=service: int(plain.inspect(s, "{{.RestartCount}}")) > restarts[s]
+                 and plain.inspect(s, "{{.State.Status}}") == "running", 120, f"Docker to restart {service}")
+    after = wait_for(lambda: plain.total_added("B"), 120, "trainer-B's store after the restart")
+    assert after >= before, f"trainer-B's store went from {before} to {after} experiences ever added"
+
+    def new_process(service: str, ready) -> dict | None:
+        stats = plain.health_file(service)
+        return stats if stats and stats["started_at"] != started[service] and ready(stats) else None
+
+    trainer = wait_for(lambda: new_process("trainer-B", lambda st: st["in_run"]), 300, "the new trainer-B to rejoin the run")
+    assert trainer["stored"] > 0, "the restarted trainer opened an empty store"  # its rows count at start
+    # the restarted vehicle interactor resumes its clock where its trainer's training stands, not at 0
+    vehicle = wait_for(lambda: new_process("vehicle-C", lambda st: st["model_source"] is not None), 300,
+                       "the new vehicle-C to drive a model")
+    assert vehicle["sim_clock"] > 0 and clock_before > 0
+    print(f"killed in round {killed_in_round}; trainer-B: {before} -> {after} experiences ever added across the SIGKILL; restarts "
+          f"{ {s: plain.inspect(s, '{{.RestartCount}}') for s in restarts} }")
+
+
+def test_every_round_completes(plain):
+    wait_for(lambda: aggregator_rounds(plain) >= ROUNDS, 900, f"all {ROUNDS} rounds")
+    stats = plain.health_file("aggregator")
+    rounds = [r["round"] for r in stats["rounds"]]
+    assert sorted(set(rounds)) == list(range(ROUNDS)), rounds
+    # the restarted trainer took part again: the last round aggregated every site's update
+    assert sorted(stats["rounds"][-1]["intersections"]) == sorted(SITES), stats["rounds"][-1]
+    status = subprocess.run(["ducf", "status", "--connect", "tcp/127.0.0.1:7447", "--json", "--timeout", "5"], capture_output=True,
+                            text=True, timeout=120)
+    assert status.returncode == 0, status.stderr
+    rows = json.loads(status.stdout)
+    assert {(r["role"], r["id"]) for r in rows} >= {("aggregator", "cloud"), *((role, x) for x in SITES for role in ("trainer", "vehicle"))}
+
+
 def test_each_image_is_built_once_and_the_lean_one_is_lean(plain):
     sizes = {}
     for image in ("ducf-lean:local", "ducf-trainer:local"):
@@ -206,40 +250,6 @@ def test_every_image_runs_every_command_it_ships(engine, image):
         dry = subprocess.run(["docker", "run", "--rm", "--network", "none", "-e", "DUCF_DRY_RUN=1", image, "ducf", "trainer",
                               "--intersection", "A", "--density", "300"], capture_output=True, text=True, timeout=180)
         assert dry.returncode == 0 and "dry_run" in dry.stderr, dry.stderr[-2000:]
-
-
-def test_sigkilled_trainer_and_vehicle_are_restarted_and_lose_no_experience(plain):
-    wait_for(lambda: aggregator_rounds(plain) >= 1, 300, "round 0 to complete")
-    before = wait_for(lambda: plain.total_added("B"), 60, "trainer-B's store")
-    restarts = {s: int(plain.inspect(s, "{{.RestartCount}}")) for s in ("trainer-B", "vehicle-C")}
-    clock_before = plain.health_file("vehicle-C")["sim_clock"]
-    for service in ("trainer-B", "vehicle-C"):
-        os.kill(plain.daemon_host_pid(service), signal.SIGKILL)  # a crash, not `docker stop`
-    for service in restarts:
-        wait_for(lambda s=service: int(plain.inspect(s, "{{.RestartCount}}")) > restarts[s]
-                 and plain.inspect(s, "{{.State.Status}}") == "running", 120, f"Docker to restart {service}")
-    after = wait_for(lambda: plain.total_added("B"), 120, "trainer-B's store after the restart")
-    assert after >= before, f"trainer-B's store went from {before} to {after} experiences ever added"
-    trainer = wait_for(lambda: (plain.health_file("trainer-B") or {}).get("in_run") and plain.health_file("trainer-B"), 300,
-                       "trainer-B to rejoin the run")
-    assert trainer["stored"] >= 1
-    # the restarted vehicle interactor resumes its clock where its trainer's training stands, not at 0
-    vehicle = wait_for(lambda: plain.health_file("vehicle-C"), 120, "vehicle-C's health file")
-    assert vehicle["sim_clock"] > 0 and clock_before > 0
-    print(f"trainer-B: {before} -> {after} experiences ever added across the SIGKILL; restarts "
-          f"{ {s: plain.inspect(s, '{{.RestartCount}}') for s in restarts} }")
-
-
-def test_every_round_completes(plain):
-    wait_for(lambda: aggregator_rounds(plain) >= ROUNDS, 900, f"all {ROUNDS} rounds")
-    stats = plain.health_file("aggregator")
-    rounds = [r["round"] for r in stats["rounds"]]
-    assert sorted(set(rounds)) == list(range(ROUNDS)), rounds
-    status = subprocess.run(["ducf", "status", "--connect", "tcp/127.0.0.1:7447", "--json", "--timeout", "5"], capture_output=True,
-                            text=True, timeout=120)
-    assert status.returncode == 0, status.stderr
-    rows = json.loads(status.stdout)
-    assert {(r["role"], r["id"]) for r in rows} >= {("aggregator", "cloud"), *((role, x) for x in SITES for role in ("trainer", "vehicle"))}
 
 
 def test_down_then_up_resumes_from_the_checkpoint(plain):
