@@ -88,7 +88,10 @@ class CloudAggregator:
 
     # ------------------------------------------------------------------ wire inputs
     def on_update(self, sample: zenoh.Sample) -> None:
-        sender = keys.parse_cloud_update_key(sample.key_expr)
+        try:
+            sender = keys.parse_cloud_update_key(sample.key_expr)
+        except ValueError:  # a key chunk that is not an id (ducf/cloud/update/a.b, a 60 kB name)
+            return self.rejects.refuse("local_update", "bad_key", str(sample.key_expr)[:120])
         got = decode_model(self.rejects, sample.payload.to_bytes(), LocalUpdate, "local_update", self.shapes,
                            lambda m, a: "key_mismatch" if sender != m.intersection else local_update_problem(self.bounds, m, a))
         if got is None:
@@ -110,7 +113,10 @@ class CloudAggregator:
         event(log, "update_received", round=msg.round, intersection=msg.intersection, samples=msg.samples, train_loss=msg.train_loss)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
-        role, node = keys.parse_alive_key(sample.key_expr)
+        try:
+            role, node = keys.parse_alive_key(sample.key_expr)
+        except ValueError:
+            return self.rejects.refuse("alive", "bad_key", str(sample.key_expr)[:120])
         if role != keys.ROLE_ET:
             return
         with self._lock:

@@ -9,7 +9,9 @@ from __future__ import annotations
 import re
 
 PREFIX = "ducf"
-_ID = "[A-Za-z0-9_-]+"
+#: the longest id (intersection, vehicle, node, role): a peer's id travels on keys, into stores and logs
+MAX_ID_LEN = 64
+_ID = f"[A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}"
 _ID_RE = re.compile(_ID)
 _EXPERIENCE_RE = re.compile(f"{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience")
 _CLOUD_UPDATE_RE = re.compile(f"{PREFIX}/cloud/update/({_ID})")
@@ -25,9 +27,10 @@ STATS_ALL = f"{PREFIX}/stats/**"
 
 
 def check_id(value: object, what: str = "id") -> str:
-    """``value`` if it is a non-empty ``[A-Za-z0-9_-]+`` string, else ValueError naming ``what``."""
+    """``value`` if it is a ``[A-Za-z0-9_-]`` string of 1 to :data:`MAX_ID_LEN` characters, else ValueError naming ``what``."""
     if not isinstance(value, str) or not _ID_RE.fullmatch(value):
-        raise ValueError(f"{what} must be a non-empty string of letters, digits, '_' or '-', got {value!r}")
+        shown = value if not isinstance(value, str) or len(value) <= 80 else f"{value[:40]}… ({len(value)} characters)"
+        raise ValueError(f"{what} must be 1 to {MAX_ID_LEN} letters, digits, '_' or '-', got {shown!r}")
     return value
 
 

@@ -131,6 +131,8 @@ def round_start_problem(b: Bounds, msg: RoundStart, arrays: Mapping[str, np.ndar
         return "other_state_features"
     if msg.deadline_s > b.max_deadline_s:
         return "deadline_out_of_range"
+    if msg.global_version > msg.round:
+        return "version_ahead_of_round"  # round r starts from at most r aggregations
     return _counts_problem(msg.round, msg.global_version) or weights_problem(b, arrays)
 
 
@@ -149,6 +151,11 @@ def local_update_problem(b: Bounds, msg: LocalUpdate, arrays: Mapping[str, np.nd
 
 
 def global_model_problem(b: Bounds, msg: GlobalModel, arrays: Mapping[str, np.ndarray]) -> str | None:
+    """A run's model version counts the rounds it aggregated, so round r's is at most r + 1: with the
+    receivers' round-step bound this keeps a forged version (2⁴⁰) from being adopted, persisted and then
+    making every later model look out of step."""
+    if msg.version > msg.round + 1:
+        return "version_ahead_of_round"
     return _features_problem(b, msg) or _counts_problem(msg.round, msg.version) or weights_problem(b, arrays)
 
 

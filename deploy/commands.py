@@ -302,7 +302,10 @@ def status(
         nodes = []
         for reply in session.liveliness().get(keys.ALIVE_ALL, timeout=timeout):
             if reply.ok is not None:
-                nodes.append(keys.parse_alive_key(reply.ok.key_expr))
+                try:
+                    nodes.append(keys.parse_alive_key(reply.ok.key_expr))
+                except ValueError:  # a token that is not a DUCF node's: not listed
+                    continue
         rows = []
         for role, node in sorted(set(nodes)):
             row = {"role": role, "id": node, "intersection": node if role in (keys.ROLE_VI, keys.ROLE_ET) else None,

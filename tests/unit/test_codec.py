@@ -217,7 +217,7 @@ def test_rejects_non_finite_weights(bad):
 def test_rejects_non_finite_floats_and_bad_fields():
     with pytest.raises(CodecError, match="invalid clock: sim_time: Input should be a finite number"):
         decode(edited(clock(), ("sim_time",), math.nan), Clock)
-    with pytest.raises(CodecError, match="intersection: Value error, intersection id must be a non-empty string"):
+    with pytest.raises(CodecError, match="intersection: Value error, intersection id must be 1 to 64 letters"):
         decode(edited(clock(), ("intersection",), "a/b"), Clock)
     with pytest.raises(CodecError, match="generated: Input should be a valid integer"):
         decode(edited(clock(), ("generated",), "3"), Clock)  # strict: no string coercion

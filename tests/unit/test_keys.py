@@ -34,9 +34,9 @@ def test_parse_round_trips(x, vid):
     assert keys.parse_alive_key(keys.alive(x, vid)) == (x, vid)
 
 
-@pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "a*", "$x", "a b", "é", "a\n", None, 3])
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "a*", "$x", "a b", "é", "a\n", None, 3, "a" * 65, "v" * 60_000])
 def test_rejects_bad_ids(bad):
-    with pytest.raises(ValueError, match=r"vehicle id must be a non-empty string of letters, digits"):
+    with pytest.raises(ValueError, match=r"vehicle id must be 1 to 64 letters, digits"):
         keys.experience("x1", bad)
     with pytest.raises(ValueError, match=r"intersection id must be"):
         keys.edge_model(bad)
