@@ -32,6 +32,7 @@ from common.messages import GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag, event, wait_until
 from common.validation import Bounds, decode_model, local_update_problem
+from common.wire_limits import limits_from_config
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
 from cloud_aggregator.strategies import FitResult, make_strategy, update_norm
 
@@ -69,7 +70,7 @@ class CloudAggregator:
         self.bounds = Bounds.from_config(cfg)
         self.run_id = load_or_create_run_id(fed.checkpoint_dir)
         self.shapes = expected_shapes(cfg.learning.hidden)
-        self.rejects = RejectCounter(log)
+        self.rejects = RejectCounter(log, limits_from_config(cfg))
         ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes, self.bounds.max_weight_abs,
                                       on_quarantine=lambda path, why: self.rejects.refuse("checkpoint", "quarantined", why))
         if ckpt is None:
@@ -92,7 +93,7 @@ class CloudAggregator:
             sender = keys.parse_cloud_update_key(sample.key_expr)
         except ValueError:  # a key chunk that is not an id (ducf/cloud/update/a.b, a 60 kB name)
             return self.rejects.refuse("local_update", "bad_key", str(sample.key_expr)[:120])
-        got = decode_model(self.rejects, sample.payload.to_bytes(), LocalUpdate, "local_update", self.shapes,
+        got = decode_model(self.rejects, sample.payload, LocalUpdate, "local_update", self.shapes,
                            lambda m, a: "key_mismatch" if sender != m.intersection else local_update_problem(self.bounds, m, a))
         if got is None:
             return

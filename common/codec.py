@@ -19,6 +19,7 @@ import logging
 import threading
 from collections import Counter
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import msgpack
@@ -32,6 +33,25 @@ DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 Msg = TypeVar("Msg")
 _F32 = np.dtype("<f4")
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WireLimit:
+    """The most one message of a kind may hold: bytes on the wire, and what msgpack may unpack from them
+    (:mod:`common.wire_limits` has the table). Checked before the payload is copied or unpacked."""
+
+    max_bytes: int
+    max_map_len: int = 32  # every message has fewer than 20 fields; a weight set has 10 tensors
+    max_array_len: int = 8  # tensor shapes
+    max_str_len: int = 256  # ids are at most 64 characters, checksums 64, tensor names 200
+    max_bin_len: int = 16  # bytes fields: only weights and experience records carry more
+
+    def widest(self, other: "WireLimit") -> "WireLimit":
+        """The limit of a receiver that takes either kind."""
+        return WireLimit(*(max(a, b) for a, b in zip(self.astuple(), other.astuple())))
+
+    def astuple(self) -> tuple[int, ...]:
+        return (self.max_bytes, self.max_map_len, self.max_array_len, self.max_str_len, self.max_bin_len)
 
 
 class CodecError(ValueError):
@@ -64,14 +84,50 @@ def _one_line(exc: ValidationError) -> str:
     return f"{where}: {first['msg']}{more}"
 
 
-def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_bytes: int = DEFAULT_MAX_BYTES) -> Msg:
-    """Parse and validate one payload as one of the ``expected`` message classes."""
+def kind_of(cls: type) -> str:
+    """The ``kind`` a message class travels as."""
+    return cls.model_fields["kind"].default
+
+
+def limit_for(limits: Mapping[str, WireLimit] | None, expected: tuple[type, ...]) -> WireLimit | None:
+    """The widest limit over the ``expected`` kinds, or None where ``limits`` has none for one of them."""
+    if not limits:
+        return None
+    found = [limits.get(kind_of(cls)) for cls in expected]
+    if any(f is None for f in found):
+        return None
+    widest = found[0]
+    for f in found[1:]:
+        widest = widest.widest(f)
+    return widest
+
+
+def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_bytes: int = DEFAULT_MAX_BYTES,
+           limit: WireLimit | None = None) -> Msg:
+    """Parse and validate one payload (bytes or zenoh.ZBytes) as one of the ``expected`` message classes.
+
+    With a ``limit``, its byte cap is checked on the payload's length before anything is copied, and
+    msgpack unpacks under its element limits: a bomb is refused while it is read, not after.
+    """
     expected_types = expected if isinstance(expected, tuple) else (expected,)
-    data = _as_bytes(payload)
-    if len(data) > max_bytes:
-        raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes", "too_large")
+    cap = max_bytes if limit is None else min(max_bytes, limit.max_bytes)
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=False)
+        size = len(payload)
+    except TypeError:
+        size = None
+    if size is not None and size > cap:
+        raise CodecError(f"payload of {size} bytes exceeds the limit of {cap} bytes", "oversize")
+    data = _as_bytes(payload)
+    if len(data) > cap:
+        raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {cap} bytes", "oversize")
+    bounds = {} if limit is None else dict(max_map_len=limit.max_map_len, max_array_len=limit.max_array_len,
+                                           max_str_len=limit.max_str_len, max_bin_len=limit.max_bin_len, max_ext_len=0)
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=False, **bounds)
+    except ValueError as exc:
+        if "exceeds max" in str(exc):  # one of the element limits: a bomb, or the wrong kind of message
+            raise CodecError(f"payload holds more than its kind allows ({exc})", "too_many_items") from None
+        raise CodecError(f"payload is not valid msgpack ({type(exc).__name__})", "not_msgpack") from None
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise CodecError(f"payload is not valid msgpack ({type(exc).__name__})", "not_msgpack") from None
     if not isinstance(obj, dict):
@@ -121,7 +177,8 @@ class RejectCounter:
     daemon's own), never text a peer chose, so the counter stays small whatever arrives.
     """
 
-    def __init__(self, logger: logging.Logger | None = None) -> None:
+    def __init__(self, logger: logging.Logger | None = None, limits: Mapping[str, WireLimit] | None = None) -> None:
+        self.limits = dict(limits or {})  # message kind → WireLimit (common.wire_limits); none: the codec's 16 MB
         self.counts: Counter[str] = Counter()
         self._log = logger or log
         self._lock = threading.Lock()
@@ -138,9 +195,12 @@ class RejectCounter:
 
     def decode(self, payload: Any, expected: type[Msg] | tuple[type[Msg], ...], kind: str, *,
                max_bytes: int = DEFAULT_MAX_BYTES) -> Msg | None:
-        """The message, or None after counting (and, the first time for its reason, logging) why not."""
+        """The message, or None after counting (and, the first time for its reason, logging) why not.
+
+        ``payload`` may be a zenoh.ZBytes: its length is checked against the kind's limit before it is copied."""
+        limit = limit_for(self.limits, expected if isinstance(expected, tuple) else (expected,))
         try:
-            return decode(payload, expected, max_bytes=max_bytes)
+            return decode(payload, expected, max_bytes=max_bytes, limit=limit)
         except CodecError as exc:
             self.refuse(kind, exc.reason, exc)
             return None

@@ -200,6 +200,7 @@ class LimitsParams(_Section):
     max_inbox: int = Field(100_000, ge=1, description="experiences a trainer buffers between store writes; more are refused")
     max_tracked_vehicles: int = Field(10_000, ge=1, description="vehicles a vehicle interactor keeps per-vehicle counters for")
     max_trainers: int = Field(1024, ge=1, description="live trainers the aggregator tracks")
+    max_batch_vehicles: int = Field(10_000, ge=1, description="vehicles one experience_batch message may carry (its wire cap follows)")
 
 
 class DUCFConfig(_Section):

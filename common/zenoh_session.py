@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from common.config import ZenohParams
+from common.wire_limits import TRANSPORT_MAX_MESSAGE_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,8 @@ def _base(mode: str, connect: list[str], listen: list[str], shared_memory: bool)
     _set(conf, "listen/endpoints", listen)
     _set(conf, "scouting/multicast/enabled", False)
     _set(conf, "transport/shared_memory/enabled", shared_memory)
+    # the first layer of the size limits (common/wire_limits.py): Zenoh's default is 1 GiB
+    _set(conf, "transport/link/rx/max_message_size", TRANSPORT_MAX_MESSAGE_SIZE)
     return conf
 
 

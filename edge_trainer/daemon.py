@@ -37,6 +37,7 @@ from common.policy import expected_shapes
 from common.runtime import StopFlag, event
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
+from common.wire_limits import limits_from_config
 from common.zenoh_session import get_latest
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
@@ -45,6 +46,7 @@ log = logging.getLogger("ducf.trainer")
 STEPS_PER_CHUNK = 25  # gradient steps between looks at the inbox and the wire
 _EXPERIENCE_LEAF = "/experience"
 _RECORD_SIZE = EXPERIENCE_RECORD.itemsize
+_MAX_SINGLE_BYTES = 64 * _RECORD_SIZE  # a vehicle key carries one record; more is looked at only to name the error
 RUN_LOOKUP_EVERY_S = 1.0  # at most one query for the aggregator's run per second, whatever arrives
 KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in the log
 
@@ -71,7 +73,7 @@ class EdgeTrainer:
         self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
         self.in_run = False  # since this process started, a round start or global model of our run was accepted (health)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
-        self.rejects = RejectCounter(log)
+        self.rejects = RejectCounter(log, limits_from_config(cfg))
         # form-checked experiences waiting for drain_inbox: one vehicle id per record, records as bytes blobs
         self.inbox_vehicles: list[str] = []
         self.inbox_blobs: list[bytes] = []
@@ -108,10 +110,13 @@ class EdgeTrainer:
 
         The hot path: a key prefix test, one id check and a byte-level form check, no numpy per message.
         """
-        payload, key = sample.payload.to_bytes(), str(sample.key_expr)
+        key = str(sample.key_expr)
         vid = key[len(self._experience_prefix):-len(_EXPERIENCE_LEAF)]
         if not (key.startswith(self._experience_prefix) and key.endswith(_EXPERIENCE_LEAF) and keys.is_id(vid)):
-            return self.rejects.refuse("experience", "key_mismatch", key)
+            return self.rejects.refuse("experience", "key_mismatch", key[:120])
+        if len(sample.payload) > _MAX_SINGLE_BYTES:  # before copying it out of Zenoh's buffer
+            return self.rejects.refuse("experience", "oversize", f"{len(sample.payload)} bytes")
+        payload = sample.payload.to_bytes()
         if not (len(payload) == _RECORD_SIZE and payload[0] == EXPERIENCE_MARKER and payload[1] == self._wire_version):
             try:
                 decode_experiences(payload, self._features)
@@ -122,7 +127,7 @@ class EdgeTrainer:
         self.enqueue([vid], payload)
 
     def on_experience_batch(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
+        payload = sample.payload  # its length is checked against the kind's cap before it is copied
         msg = self.rejects.decode(payload, ExperienceBatch, "experience_batch")
         if msg is None:
             return
@@ -148,7 +153,7 @@ class EdgeTrainer:
             self.rejects.refuse("experience", "inbox_full")
 
     def on_clock(self, sample: zenoh.Sample) -> None:
-        msg = self.rejects.decode(sample.payload.to_bytes(), Clock, "clock")
+        msg = self.rejects.decode(sample.payload, Clock, "clock")
         if msg is None:
             return
         problem = "wrong_intersection" if msg.intersection != self.x else clock_problem(self.bounds, msg)
@@ -256,8 +261,8 @@ class EdgeTrainer:
             s.declare_subscriber(keys.experience_all(x), self.on_experience),
             s.declare_subscriber(keys.experience_batch(x), self.on_experience_batch),
             s.declare_subscriber(keys.edge_clock(x), self.on_clock),
-            s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload.to_bytes())),
-            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload.to_bytes())),
+            s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload)),
+            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload)),
             s.declare_queryable(keys.edge_model(x), self.on_model_query),
             s.declare_queryable(keys.edge_threshold(x), self.on_threshold_query),
             s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive, history=True),

@@ -34,6 +34,7 @@ from common.model_file import global_version_of, load_checked
 from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
 from common.validation import Bounds, decode_model, edge_model_problem, global_model_problem, threshold_problem
+from common.wire_limits import limits_from_config
 from common.zenoh_session import get_latest
 from vehicle_interactor.selection import LastUploads, adaptive_keep, novelty, select_for_upload
 from vehicle_interactor.world import World
@@ -76,7 +77,7 @@ class UploadCounters:
 class VehicleInteractor:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
-        self.rejects = RejectCounter(log)
+        self.rejects = RejectCounter(log, limits_from_config(cfg))
         self.bounds = Bounds.from_config(cfg)
         self.shapes = expected_shapes(cfg.learning.hidden)
         self.run_id = secrets.token_hex(8)  # new each start: tells the trainer our clock restarted
@@ -192,9 +193,9 @@ class VehicleInteractor:
     def run(self) -> None:
         s, x = self.session, self.x
         subs = [
-            s.declare_subscriber(keys.edge_model(x), lambda smp: self.on_model(smp.payload.to_bytes())),
-            s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload.to_bytes())),
-            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload.to_bytes())),
+            s.declare_subscriber(keys.edge_model(x), lambda smp: self.on_model(smp.payload)),
+            s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload)),
+            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload)),
             s.liveliness().declare_subscriber(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive, history=True),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))

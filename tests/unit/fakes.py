@@ -20,6 +20,9 @@ class FakePayload:
     def to_bytes(self) -> bytes:
         return self.data
 
+    def __len__(self) -> int:  # zenoh.ZBytes has a length too: receivers check it before copying
+        return len(self.data)
+
 
 class FakeSample:
     def __init__(self, key: str, data: bytes) -> None:
