@@ -267,7 +267,7 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     health = None
     try:
         daemon = build(session, stop)
-        stop.on_forced_exit = lambda: write_json(stats, daemon.stats())
+        stop.on_forced_exit = lambda: write_json(stats, final_stats(daemon))
         stats_queryable = serve_stats(session, daemon)
         health = start_health_writer(daemon.stats)
         daemon.run()
@@ -290,10 +290,17 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         if stats_queryable is not None:
             stats_queryable.undeclare()
         if daemon is not None:
-            write_json(stats, daemon.stats())
+            write_json(stats, final_stats(daemon))
         session.close()
         event(logger, "stopped", daemon=name, signal=stop.signal, exit_code=code)
     exit_now(code)
+
+
+def final_stats(daemon) -> dict:
+    """The daemon's counters for its stats file, with the process's peak resident memory."""
+    import resource
+
+    return {**daemon.stats(), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
 
 def exit_now(code: int) -> None:

@@ -4,8 +4,11 @@ It joins a router like any client, listens to the live DUCF traffic it can see, 
 the same keys what an attacker or a buggy peer could send: *valid-looking extremes* (copies of live
 messages that still decode — checksums recomputed — with values such as round 10⁹, rule action
 1e39, density 1e308, clocks at 1e300, weights scaled 10⁴ or sign-flipped, a foreign run id) and
-*garbage* (truncated, bit-flipped, NaN-laden, 8 MB blobs). The mutations are pure functions of a
-payload and a generator; the runner stops by itself after ``count`` messages or ``seconds``.
+*garbage* (truncated, bit-flipped, NaN-laden, 8 MB blobs) and *limit attacks* (:func:`limit_attack`:
+payloads over their kind's cap, msgpack bombs, 60 kB ids, forged and replayed models, versions of
+2⁴⁰). The mutations are pure functions of a payload and a generator; the runner stops by itself after
+``count`` messages or ``seconds``, is capped in count, rate and size, and refuses a router that is not
+on this machine unless told ``--allow-remote``.
 """
 
 from __future__ import annotations
@@ -31,6 +34,11 @@ log = logging.getLogger("ducf.chaos")
 MAX_TEMPLATES = 64  # newest live payload per key kind, at most this many kinds
 EXTREME_FLOATS = (1e39, -1e39, 1e300, -1e300, 1e308, 5e8, -1.0, 3.0001)
 EXTREME_INTS = (10**9, 2**62, 2**63 - 1, 0)
+MAX_CHAOS_COUNT = 100_000  # caps of the runner: whatever the options say
+MAX_CHAOS_RATE_HZ = 1000.0
+MAX_CHAOS_SECONDS = 3600.0
+MAX_CHAOS_BYTES = 16 * 1024 * 1024
+LIMIT_ATTACKS = ("oversize", "bomb", "long_id", "forged_model", "replayed_model", "huge_version")
 
 
 def _rewrite_weights(weights: dict, rng: random.Random) -> dict:
@@ -102,13 +110,52 @@ def garbage_copy(payload: bytes, rng: random.Random) -> bytes:
     return rng.randbytes(rng.randrange(1, 512))
 
 
+def limit_attack(key: str, payload: bytes, rng: random.Random, older: bytes | None = None) -> tuple[str, bytes, str] | None:
+    """(key, payload, attack name) of one attack on the limits before decoding, made from a live message
+    on ``key``; ``older`` is an earlier payload of the same key (for a replay). None when none applies."""
+    attack = rng.choice(LIMIT_ATTACKS)
+    if attack == "oversize":  # just over the largest cap of any kind, under Zenoh's transport limit
+        return key, rng.randbytes(2 * 1024 * 1024), attack
+    if attack == "bomb":  # a payload under its cap that unpacks into thousands of map entries
+        return key, msgpack.packb({str(i): None for i in range(6_000)}), attack  # ~40 kB: under a model cap
+    if attack == "long_id":
+        if "/vehicle/" in key:  # a 60 kB vehicle id on the key
+            prefix, _, rest = key.partition("/vehicle/")
+            return f"{prefix}/vehicle/{'v' * 60_000}/{rest.split('/', 1)[-1]}", payload, attack
+        try:
+            obj = msgpack.unpackb(payload, raw=False)
+        except Exception:
+            return None
+        if isinstance(obj, dict) and "intersection" in obj:
+            return key, msgpack.packb(dict(obj, intersection="x" * 60_000), use_bin_type=True), attack
+        return None
+    try:
+        obj = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return None
+    if not isinstance(obj, dict) or not isinstance(obj.get("weights"), dict):
+        return None  # the model attacks need a model-carrying message
+    if attack == "forged_model":  # negated weights, checksum recomputed: integrity holds, origin does not
+        weights = obj["weights"]
+        tensors = {n: dict(t, data=(-np.frombuffer(t["data"], dtype="<f4")).astype("<f4").tobytes())
+                   for n, t in weights.get("tensors", {}).items()}
+        typed = {n: WireTensor(shape=tuple(t["shape"]), data=t["data"]) for n, t in tensors.items()}
+        return key, msgpack.packb(dict(obj, weights={"tensors": tensors, "checksum": weights_checksum(typed)}), use_bin_type=True), attack
+    if attack == "replayed_model":
+        return (key, older, attack) if older is not None and older != payload else None
+    field = "global_version" if "global_version" in obj and "version" not in obj else "version"
+    return key, msgpack.packb(dict(obj, **{field: 2**40}), use_bin_type=True), attack
+
+
 class HostilePeer:
     """Learns live payloads from a subscription on ``ducf/**`` and republishes mutated copies."""
 
-    def __init__(self, session, seed: int = 0, extreme_share: float = 0.6) -> None:
-        self.session, self.rng, self.extreme_share = session, random.Random(seed), extreme_share
+    def __init__(self, session, seed: int = 0, extreme_share: float = 0.6, limit_share: float = 0.0) -> None:
+        self.session, self.rng, self.extreme_share, self.limit_share = session, random.Random(seed), extreme_share, limit_share
         self.templates: dict[str, tuple[str, bytes]] = {}  # key kind → (key, payload)
-        self.sent = {"extreme": 0, "garbage": 0}
+        self.older: dict[str, bytes] = {}  # key kind → the payload before the newest (for replays)
+        self.sent = {"extreme": 0, "garbage": 0, "limits": 0}
+        self.attacks: dict[str, int] = {}
         self._lock = threading.Lock()
 
     def learn(self, sample) -> None:
@@ -116,20 +163,34 @@ class HostilePeer:
         if key.startswith(("ducf/alive", "ducf/stats")):
             return
         kind = "/".join(p for p in key.split("/") if not p.startswith("e") or not p[1:2].isdigit())
+        if len(sample.payload) > MAX_CHAOS_BYTES:
+            return
         with self._lock:
             if kind in self.templates or len(self.templates) < MAX_TEMPLATES:
+                if kind in self.templates:
+                    self.older[kind] = self.templates[kind][1]
                 self.templates[kind] = (key, sample.payload.to_bytes())
 
     def send_one(self) -> bool:
         with self._lock:
             if not self.templates:
                 return False
-            key, payload = self.templates[self.rng.choice(sorted(self.templates))]
+            kind = self.rng.choice(sorted(self.templates))
+            (key, payload), older = self.templates[kind], self.older.get(kind)
+        if self.rng.random() < self.limit_share:
+            made = limit_attack(key, payload, self.rng, older)
+            if made is None:
+                return False
+            key, data, attack = made
+            self.session.put(key, data[:MAX_CHAOS_BYTES])
+            self.sent["limits"] += 1
+            self.attacks[attack] = self.attacks.get(attack, 0) + 1
+            return True
         extreme = self.rng.random() < self.extreme_share
         data = extreme_copy(payload, self.rng) if extreme else garbage_copy(payload, self.rng)
         if data is None:
             return False
-        self.session.put(key, data)
+        self.session.put(key, data[:MAX_CHAOS_BYTES])
         self.sent["extreme" if extreme else "garbage"] += 1
         return True
 
@@ -211,6 +272,9 @@ def chaos(
     rate: Annotated[float, typer.Option(help="messages per second")] = 100.0,
     seed: Annotated[int, typer.Option(help="seed of the mutations")] = 0,
     extreme_share: Annotated[float, typer.Option(help="share of valid-looking extremes (the rest is garbage)")] = 0.6,
+    limit_share: Annotated[float, typer.Option(
+        help=f"share of attacks on the limits before decoding ({', '.join(LIMIT_ATTACKS)}), taken first")] = 0.0,
+    allow_remote: Annotated[bool, typer.Option(help="allow a router that is not on this machine (one you run)")] = False,
     poison: Annotated[Optional[str], typer.Option(help=f"instead: act as a Byzantine trainer ({', '.join(POISONS)})")] = None,
     intersection: Annotated[str, typer.Option(help="the Byzantine trainer's intersection id")] = "Z",
     density: Annotated[float, typer.Option(help="the density the Byzantine trainer claims")] = 2100.0,
@@ -227,11 +291,17 @@ def chaos(
     from common.zenoh_session import make_config
 
     setup_logging(False, "INFO")
-    if count < 1 or seconds <= 0 or rate <= 0 or not 0 <= extreme_share <= 1:
-        fail("--count, --seconds and --rate must be positive and --extreme-share in [0, 1]")
+    if count < 1 or seconds <= 0 or rate <= 0 or not 0 <= extreme_share <= 1 or not 0 <= limit_share <= 1:
+        fail("--count, --seconds and --rate must be positive and --extreme-share and --limit-share in [0, 1]")
+    if count > MAX_CHAOS_COUNT or rate > MAX_CHAOS_RATE_HZ or seconds > MAX_CHAOS_SECONDS:
+        fail(f"ducf chaos is capped at --count {MAX_CHAOS_COUNT}, --rate {MAX_CHAOS_RATE_HZ:g} and --seconds {MAX_CHAOS_SECONDS:g}")
     if poison is not None and poison not in POISONS:
         fail(f"--poison must be one of {', '.join(POISONS)}, got {poison!r}")
     cfg = daemon_config(config, set_, connect)
+    remote = [e for e in cfg.zenoh.connect if not is_loopback_endpoint(e)]
+    if remote and not allow_remote:
+        fail(f"ducf chaos attacks only routers on this machine (loopback); {remote} is not: pass --allow-remote "
+             "for a router you run elsewhere")
     try:
         session = zenoh.open(make_config(cfg.zenoh, connect_timeout_s=5.0))
     except Exception as exc:
@@ -242,7 +312,23 @@ def chaos(
             rounds = PoisonedTrainer(session, intersection, poison, density).run(seconds, stop=lambda: bool(stop))
             typer.echo(f"poisoned_rounds={rounds}")
             return
-        peer = HostilePeer(session, seed, extreme_share)
+        peer = HostilePeer(session, seed, extreme_share, limit_share)
         sent = peer.run(count, seconds, rate, stop=lambda: bool(stop))
     # what was sent, and the key kinds it had learned (and so attacked), e.g. ducf/cloud/round
-    typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()) + " kinds=" + ",".join(sorted(peer.templates)))
+    attacks = ",".join(f"{k}:{v}" for k, v in sorted(peer.attacks.items()))
+    typer.echo(" ".join(f"{k}={v}" for k, v in sent.items()) + " kinds=" + ",".join(sorted(peer.templates))
+               + (f" attacks={attacks}" if attacks else ""))
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tls/localhost:7447``, ``tcp/[::1]:7447``) is on this machine."""
+    import ipaddress
+
+    address = endpoint.split("/", 1)[-1].split("#", 1)[0]
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

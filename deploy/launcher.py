@@ -198,6 +198,9 @@ def merge_incarnations(stats: list[dict | None]) -> dict:
         if any(key in s for s in written):
             merged[key] = [item for s in written for item in s.get(key, [])]
     merged["rejected"] = sum_counts(s.get("rejected") for s in written)
+    peaks = [s["peak_rss_mb"] for s in written if isinstance(s.get("peak_rss_mb"), (int, float))]
+    if peaks:
+        merged["peak_rss_mb"] = max(peaks)  # of any one process
     return merged
 
 
@@ -206,12 +209,32 @@ def by_round(records: list[dict]) -> list[dict]:
     return [r for _, r in sorted({r["round"]: r for r in records}.items())]
 
 
-def completed_rounds(records: list[dict], seen: list[GlobalModel]) -> list[dict]:
-    """The aggregator's round records, one per distinct round, with a stub {round, version, seen_by} for a
-    round whose record was lost with a killed aggregator but whose global model the watcher saw."""
+def completed_rounds(records: list[dict], last_checkpointed: int | None) -> list[dict]:
+    """The aggregator's round records, one per distinct round, with a stub {round, seen_by: "checkpoint"} for
+    each round up to its newest checkpoint whose record was lost with a killed aggregator. Rounds complete
+    in order, so a checkpoint of round r says every round up to r was aggregated. Nothing here comes from
+    the wire: any client can publish a GlobalModel, only the aggregator writes its checkpoints."""
     known = {r["round"] for r in records}
-    stubs = [{"round": g.round, "version": g.version, "seen_by": "watcher"} for g in seen if g.round not in known]
+    last = -1 if last_checkpointed is None else last_checkpointed
+    stubs = [{"round": r, "seen_by": "checkpoint"} for r in range(last + 1) if r not in known]
     return by_round([*stubs, *records])
+
+
+def final_global_model(checkpoint_dir: Path, cfg) -> GlobalModel | None:
+    """The run's result: the aggregator's newest usable checkpoint as a GlobalModel message (None: no round
+    was aggregated). What the watcher saw on the wire is traffic accounting only."""
+    from cloud_aggregator.checkpoint import load_latest_checkpoint
+    from common.codec import weights_to_wire
+    from common.policy import expected_shapes
+
+    ckpt = load_latest_checkpoint(checkpoint_dir, expected_shapes(cfg.learning.hidden), cfg.limits.max_weight_abs)
+    if ckpt is None:
+        return None
+    run_id = ckpt.extra.get("run_id")
+    if not isinstance(run_id, str):
+        run_id = (checkpoint_dir / "run_id").read_text().strip()
+    return GlobalModel(run_id=run_id, round=ckpt.round, version=ckpt.version, weights=weights_to_wire(ckpt.arrays),
+                       strategy=ckpt.strategy, state_features=cfg.state.features)
 
 
 def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: list, ca_rounds: list[dict] = ()) -> dict:
@@ -338,7 +361,8 @@ def run_up(
     codes["aggregator"] = ca_code
     wall = time.monotonic() - started
     stats = {name: merge_incarnations(procs.incarnations(name)) for name in procs.tiers}
-    rounds = completed_rounds(by_round(stats["aggregator"].get("rounds", [])), watcher.global_models)
+    final = final_global_model(out / "aggregator", cfg)
+    rounds = completed_rounds(by_round(stats["aggregator"].get("rounds", [])), None if final is None else final.round)
     refusals = {name: s["rejected"] for name, s in stats.items()}
     refusals["watcher"] = watcher.refusals()
     router_links = watcher.router_links()
@@ -348,7 +372,8 @@ def run_up(
         "exit_codes": codes,
         "rounds_completed": len(rounds),
         "rounds": rounds,
-        "tiers": {name: procs.tier_report(name, codes.get(name)) for name in procs.tiers},
+        "tiers": {name: {**procs.tier_report(name, codes.get(name)), "peak_rss_mb": stats[name].get("peak_rss_mb")}
+                  for name in procs.tiers},
         "gave_up": gave_up,
         "refusals": refusals,
         "strategy": cfg.federation.strategy,
@@ -366,9 +391,7 @@ def run_up(
     }
     if network.topology == EDGE_CLOUD:
         summary["edge_cloud"] = edge_cloud_report(network, net, router_links, watcher.bytes_by_intersection(CLOUD, "ET->CA"))
-    models = watcher.global_models
-    if models:
-        final = models[-1]
+    if final is not None:
         summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
             densities = evaluate_densities or [d for _, d in intersections]

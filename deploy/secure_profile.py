@@ -10,7 +10,7 @@ accepts only links whose client certificate its CA signed (``enable_mtls``), and
 CN             may
 =============  ===========================================================================
 vehicle-x      put ``ducf/edge/x/vehicle/*/experience``, x's batch, clock and metrics;
-               subscribe to / get x's model and threshold;
+               subscribe to / get x's model and threshold, and the cloud's model;
                serve its counters ``ducf/stats/vehicle/x``;
                hold the token ``ducf/alive/vehicle/x``
 trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's model and threshold;
@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from common import keys
+from common.wire_limits import TRANSPORT_MAX_MESSAGE_SIZE
 
 #: the intersections of deploy/docker-compose.yml
 COMPOSE_INTERSECTIONS: tuple[str, ...] = ("A", "B", "C", "D")
@@ -117,8 +118,9 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
         )
         grants[vehicle_cn(x)] = Grant(
             publish=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)),
-            subscribe=(keys.edge_model(x), keys.edge_threshold(x)),
-            query=(keys.edge_model(x), keys.edge_threshold(x)),
+            # the cloud's model too: with no trainer alive a vehicle drives the newest global model
+            subscribe=(keys.edge_model(x), keys.edge_threshold(x), keys.cloud_model()),
+            query=(keys.edge_model(x), keys.edge_threshold(x), keys.cloud_model()),
             serve=(keys.stats(keys.ROLE_VI, x),),
             tokens=(keys.alive(keys.ROLE_VI, x),),
         )
@@ -204,6 +206,8 @@ def write_secure_router_config(cert_dir: str | Path, listen_endpoint: str,
             "link": {
                 # TLS only: a tcp/ endpoint added by mistake is refused rather than left open
                 "protocols": ["tls"],
+                # the first layer of the size limits (common/wire_limits.py); Zenoh's default is 1 GiB
+                "rx": {"max_message_size": TRANSPORT_MAX_MESSAGE_SIZE},
                 "tls": {
                     "root_ca_certificate": _cert(cert_dir, "ca.pem"),
                     "listen_certificate": _cert(cert_dir, f"{CN_ROUTER}.pem"),

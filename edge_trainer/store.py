@@ -29,12 +29,15 @@ from typing import Any
 
 import numpy as np
 
+from common.keys import MAX_ID_LEN
 from common.messages import STATE_DIM
 from common.validation import ROW_REASONS, Bounds, experience_row_problems
 
 log = logging.getLogger(__name__)
 _F32 = np.dtype("<f4")
 _STATE_BYTES = STATE_DIM * _F32.itemsize
+#: quarantined rows kept for inspection (the newest); older ones are deleted when the store is opened
+MAX_QUARANTINE = 10_000
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS experience (
@@ -89,11 +92,17 @@ class ExperienceStore:
 
     def _load(self) -> None:
         """Read the file once: quarantine what fails validation, trim to the bound (it may have been lowered
-        since), fill the mirror with the rest."""
+        since), fill the mirror with the rest.
+
+        Rows whose vehicle id or state has the wrong type or size are moved aside by SQLite itself, before
+        anything is read into Python, and the vehicle ids are never read: opening costs memory for
+        ``max_records`` fixed-size rows whatever a peer managed to write (a 15 MB vehicle id included)."""
         with self._lock, self._transaction():
-            rows = self._db.execute("SELECT id, vehicle, sim_time, state, action, loss FROM experience ORDER BY id").fetchall()
+            self._quarantine_oversized()
+            rows = self._db.execute("SELECT id, NULL, sim_time, state, action, loss FROM experience ORDER BY id").fetchall()
             states, actions = self._quarantine_invalid(rows)
             self._trim_db(len(actions))  # the oldest rows left are the first of `states`
+            self._trim_quarantine()
         states, actions = states[-self.max_records:], actions[-self.max_records:]
         n = len(actions)
         self._grow(n)
@@ -103,13 +112,32 @@ class ExperienceStore:
             log.warning("experience store %s: quarantined %s", self.path, self.quarantined)
         log.info("experience store %s opened with %d records (%d ever added)", self.path, n, self.total_added)
 
+    def _quarantine_oversized(self) -> None:
+        """Move rows with a vehicle id that is not 1 to MAX_ID_LEN characters of text, or a state that is not
+        STATE_DIM float32 values, into ``quarantine`` inside SQLite (the caller's transaction); the copy keeps
+        the first MAX_ID_LEN characters of the id."""
+        bad = (f"typeof(vehicle) != 'text' OR length(vehicle) NOT BETWEEN 1 AND {MAX_ID_LEN} "
+               f"OR typeof(state) != 'blob' OR length(state) != {_STATE_BYTES}")
+        n = self._db.execute(f"SELECT count(*) FROM experience WHERE {bad}").fetchone()[0]
+        if n:
+            self._db.execute("INSERT OR REPLACE INTO quarantine (id, vehicle, sim_time, state, action, loss, reason) "
+                             f"SELECT id, substr(CAST(vehicle AS TEXT), 1, {MAX_ID_LEN}), sim_time, substr(state, 1, {_STATE_BYTES}), "
+                             f"action, loss, 'malformed_row' FROM experience WHERE {bad}")
+            self._db.execute(f"DELETE FROM experience WHERE {bad}")
+            self.quarantined["malformed_row"] = self.quarantined.get("malformed_row", 0) + n
+
+    def _trim_quarantine(self) -> None:
+        """Keep the newest MAX_QUARANTINE quarantined rows (inside the caller's transaction)."""
+        self._db.execute("DELETE FROM quarantine WHERE id NOT IN (SELECT id FROM quarantine ORDER BY id DESC LIMIT ?)",
+                         (MAX_QUARANTINE,))
+
     def _quarantine_invalid(self, rows: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
         """Move every row that is malformed or fails the bounds into ``quarantine`` (inside the caller's
         transaction); the states and actions of the rows kept, oldest first."""
         reasons: dict[int, str] = {}
         usable = []
         for r in rows:
-            ok_types = isinstance(r[3], bytes) and len(r[3]) == _STATE_BYTES and isinstance(r[1], str) and all(
+            ok_types = isinstance(r[3], bytes) and len(r[3]) == _STATE_BYTES and all(
                 isinstance(v, (int, float)) for v in (r[2], r[4])) and (r[5] is None or isinstance(r[5], (int, float)))
             if ok_types:
                 usable.append(r)
@@ -169,8 +197,8 @@ class ExperienceStore:
         if np.isinf(losses).any() or (losses < 0).any():
             raise ValueError("losses must be non-negative and finite (NaN for none)")
         vehicles = list(vehicles)
-        if len(vehicles) != n or not all(isinstance(v, str) for v in vehicles):
-            raise ValueError(f"vehicles must be {n} strings, got {len(vehicles)} items")
+        if len(vehicles) != n or not all(isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN for v in vehicles):
+            raise ValueError(f"vehicles must be {n} ids of 1 to {MAX_ID_LEN} characters, got {len(vehicles)} items")
         if self.bounds is not None:
             problems = experience_row_problems(self.bounds, states, actions, sim_times, losses)
             if (problems >= 0).any():

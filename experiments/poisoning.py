@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common.codec import wire_to_arrays
+from common.model_file import read_model_message
 from common.zenoh_session import free_tcp_port
 from deploy.launcher import DEFAULT_INTERSECTIONS, run_up
 from deploy.watcher import TrafficWatcher
@@ -53,7 +54,7 @@ def run_variant(out: Path, attack: str, strategy: str, rounds: int, evaluate_sec
         if "process" in attacker:
             attacker["process"].terminate()
             attacker["process"].wait(30)
-    final = watcher.global_models[-1]
+    final = read_model_message(summary["global_model"])  # the aggregator's checkpoint, not the wire
     gammas_z = [dict(zip(r["intersections"], r["gammas"])).get("Z") for r in summary["rounds"]]
     return {
         "attack": attack, "strategy": strategy, "rounds": len({r["round"] for r in summary["rounds"]}),

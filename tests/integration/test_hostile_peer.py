@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from common.codec import wire_to_arrays
+from common.model_file import read_model_message
 from common.zenoh_session import free_tcp_port
 from deploy.launcher import run_up
 from deploy.watcher import TrafficWatcher
@@ -56,7 +57,7 @@ def test_federation_survives_a_hostile_peer(tmp_path):
         assert stats[f"trainer-{x}"]["run_id"] == stats["aggregator"]["run_id"]  # nobody was moved to a forged run
         assert stats[f"trainer-{x}"]["last_round"] == 3
 
-    final = watcher.global_models[-1]
+    final = read_model_message(summary["global_model"])  # the aggregator's checkpoint, not the wire
     arrays = wire_to_arrays(final.weights)
     assert all(np.isfinite(a).all() and np.abs(a).max() < 100 for a in arrays.values())
     assert final.run_id == stats["aggregator"]["run_id"]

@@ -213,6 +213,33 @@ def test_vehicle_gets_only_its_own_intersections_model(router, certs):
         del queryable
 
 
+def test_vehicle_follows_the_cloud_model(router, certs):
+    """With no trainer alive a vehicle drives the aggregator's newest global model: it may subscribe to it
+    and get it (but still not publish it: see above)."""
+    with Clients(router, certs) as c:
+        vehicle, aggregator = c.open(vehicle_cn("A")), c.open("aggregator")
+        models = Inbox(vehicle, keys.cloud_model())
+        put_when_matched(aggregator, keys.cloud_model(), b"model 4")
+        models.wait_for((keys.cloud_model(), b"model 4"))
+        queryable = aggregator.declare_queryable(keys.cloud_model(), lambda q: q.reply(keys.cloud_model(), b"model 5"))
+        assert get_latest(vehicle, keys.cloud_model(), timeout_s=ARRIVE_S) == b"model 5"
+        del models, queryable
+
+
+def test_trainer_cannot_send_another_intersections_update(router, certs):
+    with Clients(router, certs) as c:
+        trainer_a, trainer_b, aggregator = c.open(trainer_cn("A")), c.open(trainer_cn("B")), c.open("aggregator")
+        updates = Inbox(aggregator, keys.cloud_update_all())
+        put_when_matched(trainer_b, keys.cloud_update("B"), b"control B")
+        updates.wait_for((keys.cloud_update("B"), b"control B"))
+        trainer_a.put(keys.cloud_update("B"), b"forged", congestion_control=zenoh.CongestionControl.BLOCK)
+        put_when_matched(trainer_a, keys.cloud_update("A"), b"control A")  # after the forged one, on the same link
+        updates.wait_for((keys.cloud_update("A"), b"control A"))
+        time.sleep(DENIED_S)
+        assert b"forged" not in updates.payloads()
+        del updates
+
+
 def test_liveliness_tokens_only_under_ones_own_role(router, certs):
     events: queue.Queue = queue.Queue()
     with Clients(router, certs) as c:

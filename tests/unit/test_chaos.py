@@ -53,3 +53,70 @@ def test_poisoned_trainer_answers_each_round_once(kind, factor):
     assert all(np.allclose(got[n], arrays[n] * factor) for n in arrays)
     with pytest.raises(ValueError, match="unknown poison"):
         PoisonedTrainer(session, "Z", "melt", 1.0)
+
+
+def test_every_limit_attack_is_refused_by_its_receiver(tmp_path):
+    """Each attack on the limits before decoding, made from live payloads, is refused with its reason."""
+    from common.config import load_config
+    from common.messages import GlobalModel
+    from common.runtime import StopFlag
+    from common.wire_limits import wire_limits
+    from deploy.chaos import LIMIT_ATTACKS, limit_attack
+    from edge_trainer.daemon import EdgeTrainer
+    from tests.unit.fakes import FakeSample
+
+    limits = wire_limits()
+    old = encode(GlobalModel(run_id=RUN, round=0, version=1, weights=weights_to_wire(initial_arrays(1)), strategy="density"))
+    live = encode(GlobalModel(run_id=RUN, round=1, version=2, weights=weights_to_wire(initial_arrays(2)), strategy="density"))
+    reasons: dict[str, set[str]] = {}
+    cfg = load_config(None, [f"store.path={tmp_path / 'store'}"])
+    trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
+    trainer.run_id, trainer.last_round, trainer.global_version = RUN, 1, 2
+    try:
+        rng = random.Random(5)
+        for _ in range(200):
+            made = limit_attack(keys.cloud_model(), live, rng, old)
+            if made is None:
+                continue
+            key, data, attack = made
+            before = trainer.rejects.snapshot()
+            trainer.on_global(FakeSample(key, data).payload)
+            trainer.maybe_adopt_global()
+            after = trainer.rejects.snapshot()
+            new = {k for k in after if after[k] != before.get(k, 0)}
+            if attack not in ("replayed_model", "forged_model"):
+                assert new, f"{attack} was neither refused nor counted"
+            # a replay is older than what the trainer holds, a forged copy no newer: neither is adopted (a forged
+            # copy claiming a newer version would be, within the round-step rule: the ACL stops that, not this)
+            reasons.setdefault(attack, set()).update(new)
+            assert trainer.global_version == 2, f"{attack} was adopted"
+        experience = experience_records(np.ones(24), [0.5], None, 1.0, 0).tobytes()
+        key, data, attack = next(m for m in (limit_attack(keys.experience("A", "v1"), experience, random.Random(i))
+                                             for i in range(100)) if m and m[2] == "long_id")
+        trainer.on_experience(FakeSample(key, data))
+        assert trainer.rejects.snapshot()["experience:key_mismatch"] == 1
+    finally:
+        trainer.store.close()
+    assert set(reasons) == set(LIMIT_ATTACKS) - {"long_id"} | ({"long_id"} if "long_id" in reasons else set())
+    assert reasons["oversize"] == {"global_model:oversize"} and reasons["bomb"] == {"global_model:too_many_items"}
+    assert reasons["huge_version"] == {"global_model:version_ahead_of_round"}
+    assert len(limit_attack(keys.cloud_model(), live, random.Random(0), old)[1]) < limits["experience_batch"].max_bytes * 2
+
+
+@pytest.mark.parametrize("endpoint,local", [("tcp/127.0.0.1:7447", True), ("tls/localhost:7447", True), ("tcp/[::1]:7447", True),
+                                            ("tcp/127.3.4.5:1", True), ("tcp/10.0.0.1:7447", False), ("tcp/example.org:7447", False)])
+def test_loopback_endpoints(endpoint, local):
+    from deploy.chaos import is_loopback_endpoint
+
+    assert is_loopback_endpoint(endpoint) is local
+
+
+def test_chaos_refuses_a_remote_router_and_options_past_its_caps():
+    from typer.testing import CliRunner
+
+    from deploy.cli import app
+
+    r = CliRunner().invoke(app, ["chaos", "--connect", "tcp/10.1.2.3:7447", "--count", "5"])
+    assert r.exit_code == 2 and "--allow-remote" in r.output
+    r = CliRunner().invoke(app, ["chaos", "--connect", "tcp/127.0.0.1:1", "--count", "1000000"])
+    assert r.exit_code == 2 and "capped" in r.output

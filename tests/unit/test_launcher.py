@@ -157,9 +157,11 @@ def test_global_models_count_distinct_rounds_and_the_newest_per_round_wins():
 def test_completed_rounds_are_distinct_with_stubs_for_records_lost_with_a_killed_aggregator():
     records = by_round([{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "old"}, {"round": 2, "version": 3, "x": "new"}])
     assert records == [{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "new"}]
-    seen = [SimpleNamespace(round=r, version=r + 1) for r in (0, 1, 2)]
-    assert completed_rounds(records, seen) == [
-        {"round": 0, "version": 1}, {"round": 1, "version": 2, "seen_by": "watcher"}, {"round": 2, "version": 3, "x": "new"}]
+    # the newest checkpoint says round 2 was aggregated: round 1's record was lost with a killed aggregator
+    assert completed_rounds(records, 2) == [
+        {"round": 0, "version": 1}, {"round": 1, "seen_by": "checkpoint"}, {"round": 2, "version": 3, "x": "new"}]
+    assert completed_rounds(records, None) == records
+    assert completed_rounds([], 1) == [{"round": 0, "seen_by": "checkpoint"}, {"round": 1, "seen_by": "checkpoint"}]
 
 
 def test_merged_stats_sum_counters_join_lists_and_survive_missing_files():

@@ -89,7 +89,7 @@ def test_mirror_grows_then_wraps(tmp_path):
     (dict(actions=np.array([0.0, np.nan, 1.0])), "actions contain NaN"),
     (dict(actions=np.zeros(2)), r"actions must have shape \(3,\)"),
     (dict(sim_times=np.array([0.0, np.inf, 1.0])), "sim_times contain NaN or inf"),
-    (dict(vehicles=["a", "b"]), "vehicles must be 3 strings"),
+    (dict(vehicles=["a", "b"]), "vehicles must be 3 ids of 1 to 64 characters"),
     (dict(losses=np.array([0.0, -1.0, 1.0])), "losses must be non-negative"),
     (dict(losses=np.array([0.0, np.inf, 1.0])), "losses must be non-negative"),
 ])
@@ -166,3 +166,55 @@ def test_rows_failing_validation_are_refused_and_quarantined_on_open(tmp_path):
         assert len(store) == 4 and store.quarantined == {}
         (n,) = store._db.execute("SELECT count(*) FROM quarantine").fetchone()
         assert n == 3
+
+
+def test_a_store_poisoned_with_huge_vehicle_ids_reopens_in_bounded_memory(tmp_path):
+    """40 rows with a 15 MB vehicle id each (written by an older build, or by hand): opening the store moves
+    them aside inside SQLite, never reads them into Python, and keeps at most MAX_QUARANTINE rows aside."""
+    import resource
+    import sqlite3
+
+    from edge_trainer import store as store_module
+
+    path = tmp_path / "A.sqlite"
+    with ExperienceStore(path, max_records=1000) as store:
+        store.add(np.zeros((5, 24)), np.zeros(5), np.arange(5.0), ["v1"] * 5)
+    db = sqlite3.connect(path)
+    huge = "v" * 15_000_000
+    db.executemany("INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES (?, 1.0, ?, 0.0, NULL)",
+                   [(huge, np.zeros(24, dtype="<f4").tobytes())] * 40)
+    db.commit()
+    db.close()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with ExperienceStore(path, max_records=1000) as store:
+        assert len(store) == 5 and store.quarantined == {"malformed_row": 40}
+        (longest,) = store._db.execute("SELECT max(length(vehicle)) FROM quarantine").fetchone()
+        assert longest == 64
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mb < 200, f"opening grew the peak RSS by {grown_mb:.0f} MB for 600 MB of ids"
+    with pytest.raises(ValueError, match="ids of 1 to 64"):
+        ExperienceStore(tmp_path / "B.sqlite", 10).add(np.zeros((1, 24)), [0.0], [0.0], ["v" * 65])
+    # the quarantine is bounded too
+    db = sqlite3.connect(path)
+    db.executemany("INSERT INTO quarantine (vehicle, sim_time, state, action, loss, reason) VALUES ('v', 0, x'', 0, NULL, 'x')",
+                   [()] * (store_module.MAX_QUARANTINE + 50))
+    db.commit()
+    db.close()
+    with ExperienceStore(path, max_records=1000) as store:
+        (kept,) = store._db.execute("SELECT count(*) FROM quarantine").fetchone()
+        assert kept == store_module.MAX_QUARANTINE
+
+
+def test_the_row_bound_is_a_byte_bound(tmp_path):
+    """Every row is of bounded size (a vehicle id of at most 64 characters, 24 float32, 3 numbers), so
+    ``max_records`` bounds the file: measured at full-length ids, under 400 bytes a row."""
+    path = tmp_path / "A.sqlite"
+    rows = 20_000
+    with ExperienceStore(path, max_records=rows) as store:
+        for _ in range(rows // 1000 + 2):  # past the bound: the oldest go
+            store.add(np.random.default_rng(0).normal(size=(1000, 24)), np.zeros(1000), np.zeros(1000), ["v" * 64] * 1000)
+        store._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        assert len(store) == rows
+    size = path.stat().st_size
+    print(f"{size / rows:.0f} bytes per row at {rows} rows with 64-character ids")
+    assert size / rows < 400
