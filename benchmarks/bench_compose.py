@@ -60,7 +60,8 @@ def main() -> None:
     rounds = 2 if args.quick else args.rounds
     tmp = Path(tempfile.mkdtemp())
     (tmp / "ducf.toml").write_text(f"[federation]\nrounds = {rounds}\n")
-    env = dict(os.environ, COMPOSE_PROJECT_NAME="ducfbench", DUCF_TOML=str(tmp / "ducf.toml"))
+    sh(["ducf", "keys", "init", str(tmp / "keys")], dict(os.environ))
+    env = dict(os.environ, COMPOSE_PROJECT_NAME="ducfbench", DUCF_TOML=str(tmp / "ducf.toml"), DUCF_KEYS=str(tmp / "keys"))
     out: dict = {"rounds": rounds}
     try:
         t = time.monotonic()

@@ -31,6 +31,7 @@ from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag, event, wait_until
+from common.signing import Signer
 from common.validation import Bounds, decode_model, local_update_problem
 from common.wire_limits import limits_from_config
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
@@ -71,6 +72,7 @@ class CloudAggregator:
         self.run_id = load_or_create_run_id(fed.checkpoint_dir)
         self.shapes = expected_shapes(cfg.learning.hidden)
         self.rejects = RejectCounter(log, limits_from_config(cfg))
+        self.signer = Signer.from_config(cfg)
         ckpt = load_latest_checkpoint(fed.checkpoint_dir, self.shapes, self.bounds.max_weight_abs,
                                       on_quarantine=lambda path, why: self.rejects.refuse("checkpoint", "quarantined", why))
         if ckpt is None:
@@ -94,7 +96,8 @@ class CloudAggregator:
         except ValueError:  # a key chunk that is not an id (ducf/cloud/update/a.b, a 60 kB name)
             return self.rejects.refuse("local_update", "bad_key", str(sample.key_expr)[:120])
         got = decode_model(self.rejects, sample.payload, LocalUpdate, "local_update", self.shapes,
-                           lambda m, a: "key_mismatch" if sender != m.intersection else local_update_problem(self.bounds, m, a))
+                           lambda m, a: "key_mismatch" if sender != m.intersection
+                           else self.signer.problem(m) or local_update_problem(self.bounds, m, a))
         if got is None:
             return
         (msg, arrays), problem = got, None
@@ -177,8 +180,9 @@ class CloudAggregator:
         with self._lock:
             self.results, self.open_round = {}, r
             expected = self.expected = set(self.alive_trainers)
-        msg = RoundStart(run_id=self.run_id, round=r, weights=weights_to_wire(self.arrays), deadline_s=fed.round_deadline_s,
-                         strategy=self.strategy.name, global_version=self.version, state_features=self.cfg.state.features)
+        msg = self.signer.sign(RoundStart(run_id=self.run_id, round=r, weights=weights_to_wire(self.arrays),
+                                          deadline_s=fed.round_deadline_s, strategy=self.strategy.name, global_version=self.version,
+                                          state_features=self.cfg.state.features))
         self._round_payload = encode(msg)
         self.session.put(keys.CLOUD_ROUND, self._round_payload, congestion_control=zenoh.CongestionControl.BLOCK)
         event(log, "round_started", round=r, trainers=sorted(expected), deadline_s=fed.round_deadline_s)
@@ -212,8 +216,8 @@ class CloudAggregator:
         return sum(n for label, n in self.rejects.snapshot().items() if label.startswith("local_update:"))
 
     def global_message(self, r: int) -> GlobalModel:
-        return GlobalModel(run_id=self.run_id, round=r, version=self.version, weights=weights_to_wire(self.arrays),
-                           strategy=self.strategy.name, state_features=self.cfg.state.features)
+        return self.signer.sign(GlobalModel(run_id=self.run_id, round=r, version=self.version, weights=weights_to_wire(self.arrays),
+                                            strategy=self.strategy.name, state_features=self.cfg.state.features))
 
     def stats(self) -> dict:
         return {"role": keys.ROLE_CA, "strategy": self.strategy.name, "next_round": self.next_round,

@@ -177,6 +177,13 @@ class StoreParams(_Section):
     max_records: int = Field(200_000, ge=1, description="oldest records are dropped past this")
 
 
+class SecurityParams(_Section):
+    """Signatures on round starts, models and updates (common/signing.py; `ducf keys init DIR` makes the files)."""
+
+    signing_key: str | None = Field(None, description="this daemon's private key file (aggregator, trainer-X): it signs what it sends")
+    trusted_keys: str | None = Field(None, description="public.json of the key set: round starts, models and updates must carry a valid signature")
+
+
 class ZenohParams(_Section):
     mode: Literal["client", "peer", "router"] = "client"
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
@@ -214,6 +221,7 @@ class DUCFConfig(_Section):
     federation: FederationParams = FederationParams()
     store: StoreParams = StoreParams()
     zenoh: ZenohParams = ZenohParams()
+    security: SecurityParams = SecurityParams()
     limits: LimitsParams = LimitsParams()
 
     @property

@@ -134,6 +134,7 @@ class EdgeModel(_Wire):
     global_version: Count = 0  # the global model these weights start from (or are): vehicles drive the newest
     weights: WireWeights
     state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
 class Threshold(_Wire):
@@ -194,6 +195,7 @@ class RoundStart(_Wire):
     strategy: Annotated[str, Field(min_length=1)]
     global_version: Count
     state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
 class LocalUpdate(_Wire):
@@ -208,6 +210,7 @@ class LocalUpdate(_Wire):
     train_loss: NonNeg
     steps: Count
     state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
 class GlobalModel(_Wire):
@@ -219,6 +222,7 @@ class GlobalModel(_Wire):
     weights: WireWeights
     strategy: Annotated[str, Field(min_length=1)]
     state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
 Message = ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel

@@ -39,6 +39,7 @@ COMMANDS: dict[str, CommandSpec] = {
     "router": CommandSpec("deploy.commands", "router"),
     "status": CommandSpec("deploy.commands", "status"),
     "health": CommandSpec("deploy.health", "health"),
+    "keys": CommandSpec("deploy.keys", "keys"),
     "chaos": CommandSpec("deploy.chaos", "chaos"),
     "experiment": CommandSpec("experiments.cli", "experiment", ("edge_trainer", "torch", "matplotlib")),
     "eval": CommandSpec("deploy.commands", "eval_", ("vehicle_interactor",)),

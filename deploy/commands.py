@@ -49,6 +49,8 @@ def up(
     max_restarts: Annotated[int, typer.Option(
         min=0, help="restarts per tier after it dies, with backoff 0.5, 1, 2 … 8 s (0: the first death stops the run)")
     ] = DEFAULT_MAX_RESTARTS,
+    signing: Annotated[bool, typer.Option(
+        help="a key set for the run (in --out/keys): rounds, models and updates signed and verified")] = True,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_json: LogJsonOpt = False,
@@ -68,7 +70,7 @@ def up(
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the run like Ctrl-C: tiers first
     try:
         summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True,
-                         max_restarts=max_restarts, topology=topology)
+                         max_restarts=max_restarts, topology=topology, signing=signing)
     except KeyboardInterrupt:
         typer.echo("ducf up: interrupted; every tier was stopped", err=True)
         raise typer.Exit(130) from None

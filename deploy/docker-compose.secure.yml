@@ -47,6 +47,7 @@ services:
       - ${DUCF_CERTS:-./certs}/aggregator.pem:/certs/aggregator.pem:ro
       - ${DUCF_CERTS:-./certs}/aggregator.key:/certs/aggregator.key:ro
     command: ["ducf", "aggregator", "--log-json", "--set", "federation.checkpoint_dir=/data/checkpoints", "--set", "federation.expected_trainers=4", "--set", "federation.linger=true",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/aggregator.key",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/aggregator.pem", "--set", "zenoh.tls_key=/certs/aggregator.key"]
 
   trainer-A:
@@ -60,6 +61,7 @@ services:
       - ${DUCF_CERTS:-./certs}/trainer-A.pem:/certs/trainer-A.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-A.key:/certs/trainer-A.key:ro
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json", "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-A.key",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-A.pem", "--set", "zenoh.tls_key=/certs/trainer-A.key"]
 
   vehicle-A:
@@ -73,6 +75,7 @@ services:
       - ${DUCF_CERTS:-./certs}/vehicle-A.pem:/certs/vehicle-A.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-A.key:/certs/vehicle-A.key:ro
     command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-A.pem", "--set", "zenoh.tls_key=/certs/vehicle-A.key"]
 
   trainer-B:
@@ -86,6 +89,7 @@ services:
       - ${DUCF_CERTS:-./certs}/trainer-B.pem:/certs/trainer-B.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-B.key:/certs/trainer-B.key:ro
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json", "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-B.key",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-B.pem", "--set", "zenoh.tls_key=/certs/trainer-B.key"]
 
   vehicle-B:
@@ -99,6 +103,7 @@ services:
       - ${DUCF_CERTS:-./certs}/vehicle-B.pem:/certs/vehicle-B.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-B.key:/certs/vehicle-B.key:ro
     command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-B.pem", "--set", "zenoh.tls_key=/certs/vehicle-B.key"]
 
   trainer-C:
@@ -112,6 +117,7 @@ services:
       - ${DUCF_CERTS:-./certs}/trainer-C.pem:/certs/trainer-C.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-C.key:/certs/trainer-C.key:ro
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json", "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-C.key",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-C.pem", "--set", "zenoh.tls_key=/certs/trainer-C.key"]
 
   vehicle-C:
@@ -125,6 +131,7 @@ services:
       - ${DUCF_CERTS:-./certs}/vehicle-C.pem:/certs/vehicle-C.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-C.key:/certs/vehicle-C.key:ro
     command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-C.pem", "--set", "zenoh.tls_key=/certs/vehicle-C.key"]
 
   trainer-D:
@@ -138,6 +145,7 @@ services:
       - ${DUCF_CERTS:-./certs}/trainer-D.pem:/certs/trainer-D.pem:ro
       - ${DUCF_CERTS:-./certs}/trainer-D.key:/certs/trainer-D.key:ro
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json", "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-D.key",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-D.pem", "--set", "zenoh.tls_key=/certs/trainer-D.key"]
 
   vehicle-D:
@@ -151,4 +159,5 @@ services:
       - ${DUCF_CERTS:-./certs}/vehicle-D.pem:/certs/vehicle-D.pem:ro
       - ${DUCF_CERTS:-./certs}/vehicle-D.key:/certs/vehicle-D.key:ro
     command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json",
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-D.pem", "--set", "zenoh.tls_key=/certs/vehicle-D.key"]

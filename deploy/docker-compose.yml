@@ -20,6 +20,10 @@
 # router (tcp/zenohd-X:7447), the aggregator the cloud router (tcp/zenohd:7447). What differs per
 # service (intersection, density, where its state lives) is on its command line;
 # `--set section.key=value` there wins over the TOML file.
+# Signatures. The aggregator signs its round starts and global models, each trainer its updates and
+# edge models, and every service verifies them against public.json (common/signing.py). Make the key
+# set once with `ducf keys init deploy/keys` (or point $DUCF_KEYS at another directory); each service
+# mounts public.json and, if it signs, its own key only.
 # State. Each trainer's experience store (store.path) is on its own named volume, the aggregator's
 # checkpoints (federation.checkpoint_dir) on another: `docker compose down` keeps them, and a
 # restarted service resumes from them; `down -v` deletes them.
@@ -99,7 +103,8 @@ services:
     build: *build-lean
     command: ["ducf", "aggregator", "--log-json",
               "--set", "federation.checkpoint_dir=/data/checkpoints",
-              "--set", "federation.expected_trainers=4", "--set", "federation.linger=true"]
+              "--set", "federation.expected_trainers=4", "--set", "federation.linger=true",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/aggregator.key"]
     environment:
       DUCF_CONNECT: tcp/zenohd:7447
       DUCF_CONFIG: /config/ducf.toml
@@ -109,6 +114,8 @@ services:
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - checkpoints:/data/checkpoints
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
+      - ${DUCF_KEYS:-./keys}/aggregator.key:/keys/aggregator.key:ro
     healthcheck: *healthcheck
 
   # ---- intersection A: 300 veh/lane/hour: its router, edge trainer and vehicle interactor
@@ -123,13 +130,16 @@ services:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
-              "--set", "store.path=/data/experience"]
+              "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-A.key"]
     depends_on:
       zenohd-A:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-A:/data/experience
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
+      - ${DUCF_KEYS:-./keys}/trainer-A.key:/keys/trainer-A.key:ro
     healthcheck: *healthcheck
 
   vehicle-A:
@@ -137,12 +147,14 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
-    command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json"]
+    command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
       zenohd-A:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
 
   # ---- intersection B: 900 veh/lane/hour: its router, edge trainer and vehicle interactor
@@ -156,13 +168,16 @@ services:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
-              "--set", "store.path=/data/experience"]
+              "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-B.key"]
     depends_on:
       zenohd-B:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-B:/data/experience
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
+      - ${DUCF_KEYS:-./keys}/trainer-B.key:/keys/trainer-B.key:ro
     healthcheck: *healthcheck
 
   vehicle-B:
@@ -170,12 +185,14 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
-    command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json"]
+    command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
       zenohd-B:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
 
   # ---- intersection C: 1500 veh/lane/hour: its router, edge trainer and vehicle interactor
@@ -189,13 +206,16 @@ services:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
-              "--set", "store.path=/data/experience"]
+              "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-C.key"]
     depends_on:
       zenohd-C:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-C:/data/experience
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
+      - ${DUCF_KEYS:-./keys}/trainer-C.key:/keys/trainer-C.key:ro
     healthcheck: *healthcheck
 
   vehicle-C:
@@ -203,12 +223,14 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
-    command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json"]
+    command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
       zenohd-C:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
 
   # ---- intersection D: 2100 veh/lane/hour: its router, edge trainer and vehicle interactor
@@ -222,13 +244,16 @@ services:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
-              "--set", "store.path=/data/experience"]
+              "--set", "store.path=/data/experience",
+              "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-D.key"]
     depends_on:
       zenohd-D:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - experience-D:/data/experience
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
+      - ${DUCF_KEYS:-./keys}/trainer-D.key:/keys/trainer-D.key:ro
     healthcheck: *healthcheck
 
   vehicle-D:
@@ -236,12 +261,14 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
-    command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json"]
+    command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json",
+              "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
       zenohd-D:
         condition: service_healthy
     volumes:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
+      - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
 
 volumes:

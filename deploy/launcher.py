@@ -30,6 +30,7 @@ from pathlib import Path
 
 from common.messages import GlobalModel
 from common.runtime import event
+from common.signing import AGGREGATOR, PUBLIC_FILE, init_key_set, trainer_identity
 from common.validation import Bounds
 from deploy.topology import CLOUD, EDGE_CLOUD, SINGLE, edge_cloud_report, open_network, plan
 from deploy.watcher import TrafficWatcher
@@ -306,6 +307,22 @@ def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int,
     return rows
 
 
+def run_key_set(directory: Path, intersections: list[str]) -> tuple[dict[str, Path], Path]:
+    """The run's key set (one per run: `ducf up` clears it unless --resume): identity → key file, and public.json."""
+    return init_key_set(directory, intersections), directory / PUBLIC_FILE
+
+
+def signing_sets(keyed: tuple[dict[str, Path], Path] | None, identity: str | None) -> list[str]:
+    """The --set options that make a tier sign as ``identity`` (None: verify only) and trust the run's keys."""
+    if keyed is None:
+        return []
+    files, public = keyed
+    out = ["--set", f"security.trusted_keys={json.dumps(str(public))}"]
+    if identity is not None:
+        out += ["--set", f"security.signing_key={json.dumps(str(files[identity]))}"]
+    return out
+
+
 def run_up(
     intersections: list[tuple[str, float]],
     out: Path,
@@ -322,12 +339,15 @@ def run_up(
     max_restarts: int = DEFAULT_MAX_RESTARTS,
     on_tier_start=None,
     topology: str = SINGLE,
+    signing: bool = True,
 ) -> dict:
     """Run one federated training over real processes; returns (and writes) the summary.
 
     A tier that dies is restarted up to `max_restarts` times (see `supervise`); `on_tier_start(name, pid)`
     is called after every start and restart of a tier. `topology` is ``single`` (one router, on `port`)
     or ``edge-cloud`` (a router per intersection and a cloud router on `port`; see `deploy.topology`).
+    With `signing` (the default) the run gets its own key set in ``out/keys``: the aggregator and the
+    trainers sign what steers the federation, and every tier verifies it (common/signing.py).
     """
     import shutil
 
@@ -338,7 +358,7 @@ def run_up(
     out = Path(out)
     network = plan(topology, [x for x, _ in intersections], port)  # a bad topology fails before anything is removed
     if not resume:
-        for sub in ("experience", "aggregator", "stats"):
+        for sub in ("experience", "aggregator", "stats", "keys"):
             shutil.rmtree(out / sub, ignore_errors=True)
     sets = [f"store.path={out / 'experience'}", f"federation.checkpoint_dir={out / 'aggregator'}", *sets]
     cfg = load_config(config, sets)
@@ -349,12 +369,16 @@ def run_up(
     started = time.monotonic()
     with open_network(network, watcher) as net:
         procs = Processes(out, endpoint, sets, config, on_start=on_tier_start)
+        keyed = run_key_set(out / "keys", [x for x, _ in intersections]) if signing else None
         try:
-            procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}")
+            procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}",
+                        *signing_sets(keyed, AGGREGATOR))
             for x, density in intersections:
                 site = network.endpoint_of(x)
-                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}", endpoint=site)
-                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}", endpoint=site)
+                procs.start(f"trainer-{x}", "trainer", "--intersection", x, "--density", f"{density:g}",
+                            *signing_sets(keyed, trainer_identity(x)), endpoint=site)
+                procs.start(f"vehicle-{x}", "vehicle", "--intersection", x, "--density", f"{density:g}",
+                            *signing_sets(keyed, None), endpoint=site)
             ca_code, gave_up = supervise(procs, watcher, cfg.federation.rounds, progress, max_restarts)
         finally:  # whatever happens here (Ctrl-C included), no tier outlives the launcher
             codes = procs.stop_all()

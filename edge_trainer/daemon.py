@@ -35,6 +35,7 @@ from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WI
 from common.model_file import load_checked
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
+from common.signing import Signer
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
 from common.wire_limits import limits_from_config
@@ -74,6 +75,7 @@ class EdgeTrainer:
         self.in_run = False  # since this process started, a round start or global model of our run was accepted (health)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log, limits_from_config(cfg))
+        self.signer = Signer.from_config(cfg)
         # form-checked experiences waiting for drain_inbox: one vehicle id per record, records as bytes blobs
         self.inbox_vehicles: list[str] = []
         self.inbox_blobs: list[bytes] = []
@@ -177,7 +179,7 @@ class EdgeTrainer:
         reply is the one way to join a run (a fresh aggregator's, or one that went on while we were down).
         """
         got = decode_model(self.rejects, payload, RoundStart, "round_start", self.shapes,
-                           lambda m, a: round_start_problem(self.bounds, m, a, STRATEGY_NAMES))
+                           lambda m, a: self.signer.problem(m) or round_start_problem(self.bounds, m, a, STRATEGY_NAMES))
         if got is None:
             return
         msg, problem = got[0], None
@@ -211,7 +213,7 @@ class EdgeTrainer:
         """A round's global model: adopted, once we are idle, if it is of our run and newer than ours (the
         last round's reaches the vehicles this way; the others also start the next round)."""
         got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
-                           lambda m, a: global_model_problem(self.bounds, m, a))
+                           lambda m, a: self.signer.problem(m) or global_model_problem(self.bounds, m, a))
         if got is None:
             return
         (msg, arrays), problem = got, None
@@ -223,6 +225,8 @@ class EdgeTrainer:
                 problem = "other_run"
             elif not msg.round <= self.last_round + self.cfg.limits.max_round_step:
                 problem = "round_out_of_step"
+            if problem is None and msg.version < self.global_version:
+                problem = "older_version"  # a replay: the aggregator's versions only grow within a run
             if problem is None:
                 self.in_run = True  # the aggregator's run is ours (after its last round, its model says so)
             if problem is None and msg.version > self.global_version:
@@ -378,7 +382,7 @@ class EdgeTrainer:
     def finish_round(self) -> None:
         r = self.round
         train_loss = float(np.mean(self.round_losses)) if self.round_losses else 0.0
-        msg = LocalUpdate(
+        msg = self.signer.sign(LocalUpdate(
             run_id=r.run_id,
             round=r.round,
             intersection=self.x,
@@ -388,7 +392,7 @@ class EdgeTrainer:
             train_loss=train_loss,
             steps=self.round_steps,
             state_features=self._features,
-        )
+        ))
         payload = encode(msg)
         self.session.put(keys.cloud_update(self.x), payload, congestion_control=zenoh.CongestionControl.BLOCK)
         record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
@@ -403,8 +407,8 @@ class EdgeTrainer:
         return weights_to_wire(self.trainer.arrays())
 
     def _model_message(self) -> bytes:
-        return encode(EdgeModel(intersection=self.x, version=self.version, global_version=self.global_version,
-                                weights=self._weights(), state_features=self._features))
+        return encode(self.signer.sign(EdgeModel(intersection=self.x, version=self.version, global_version=self.global_version,
+                                                 weights=self._weights(), state_features=self._features)))
 
     def publish_model(self) -> None:
         self.version += 1

@@ -48,8 +48,10 @@ def run_variant(out: Path, attack: str, strategy: str, rounds: int, evaluate_sec
     if ATTACKS[attack] is not None:
         threading.Thread(target=attack_thread, daemon=True).start()
     try:
+        # a Byzantine trainer holds a valid key (a compromised trainer): signatures cannot stop it, and the
+        # attacker here has none, so the run goes without them and the strategies alone are measured
         summary = run_up(list(DEFAULT_INTERSECTIONS), out, [*STRATEGIES[strategy], f"federation.rounds={rounds}"], port=port,
-                         evaluate_seconds=evaluate_seconds, evaluate_seeds=2, progress=False, watcher=watcher)
+                         evaluate_seconds=evaluate_seconds, evaluate_seeds=2, progress=False, watcher=watcher, signing=False)
     finally:
         if "process" in attacker:
             attacker["process"].terminate()

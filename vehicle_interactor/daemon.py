@@ -33,6 +33,7 @@ from common.messages import (EXPERIENCE_RECORD, STATE_DIM, Clock, EdgeMetrics, E
 from common.model_file import global_version_of, load_checked
 from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
+from common.signing import Signer
 from common.validation import Bounds, decode_model, edge_model_problem, global_model_problem, threshold_problem
 from common.wire_limits import limits_from_config
 from common.zenoh_session import get_latest
@@ -78,6 +79,7 @@ class VehicleInteractor:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
         self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log, limits_from_config(cfg))
+        self.signer = Signer.from_config(cfg)  # verifies only: a vehicle signs nothing
         self.bounds = Bounds.from_config(cfg)
         self.shapes = expected_shapes(cfg.learning.hidden)
         self.run_id = secrets.token_hex(8)  # new each start: tells the trainer our clock restarted
@@ -111,7 +113,8 @@ class VehicleInteractor:
     # ------------------------------------------------------------------ inputs from the trainer and the cloud
     def on_model(self, payload) -> None:
         got = decode_model(self.rejects, payload, EdgeModel, "edge_model", self.shapes,
-                           lambda m, a: "wrong_intersection" if m.intersection != self.x else edge_model_problem(self.bounds, m, a))
+                           lambda m, a: "wrong_intersection" if m.intersection != self.x
+                           else self.signer.problem(m) or edge_model_problem(self.bounds, m, a))
         if got is None:
             return
         msg, arrays = got
@@ -140,7 +143,7 @@ class VehicleInteractor:
         if self.trainer_alive:
             return
         got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
-                           lambda m, a: global_model_problem(self.bounds, m, a))
+                           lambda m, a: self.signer.problem(m) or global_model_problem(self.bounds, m, a))
         if got is None:
             return
         msg, arrays = got

@@ -126,9 +126,13 @@ def engine():
 
 
 def make_env(tmp: Path, rounds: int, **extra: str) -> dict[str, str]:
+    """A test TOML (DUCF_TOML), a key set made as deploy/README says (`ducf keys init`, DUCF_KEYS), and a
+    project name of the tests' own."""
     toml = tmp / "ducf.toml"
     toml.write_text(f"[federation]\nrounds = {rounds}\n")
-    return dict(os.environ, COMPOSE_PROJECT_NAME=f"ducftest{uuid.uuid4().hex[:6]}", DUCF_TOML=str(toml), **extra)
+    subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
+    return dict(os.environ, COMPOSE_PROJECT_NAME=f"ducftest{uuid.uuid4().hex[:6]}", DUCF_TOML=str(toml),
+                DUCF_KEYS=str(tmp / "keys"), **extra)
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +164,9 @@ def test_up_wait_returns_with_every_service_healthy(plain):
     for service, row in states.items():
         assert row["State"] == "running" and row.get("Health") == "healthy", (service, row["State"], row.get("Health"))
     # healthy means something: every trainer is in the aggregator's run, every vehicle drives a model
-    run_id = plain.health_file("aggregator")["run_id"]
+    aggregator = plain.health_file("aggregator")
+    run_id = aggregator["run_id"]
+    assert not any(":unsigned" in k or ":bad_signature" in k for k in aggregator["rejected"]), aggregator["rejected"]
     for x in SITES:
         trainer, vehicle = plain.health_file(f"trainer-{x}"), plain.health_file(f"vehicle-{x}")
         assert trainer["in_run"] and trainer["run_id"] == run_id, x

@@ -1,8 +1,11 @@
-"""A client that answers every global model with a forged copy (negated weights, same run, round and
-version, checksum recomputed) while `ducf up` runs: the run's result is still the aggregator's."""
+"""A client that answers every global model while `ducf up` runs with forged copies — negated weights (same
+run, round, version and signature, checksum recomputed), an unsigned copy, a version of 2⁴⁰, and a replay
+of the run's first model: the run's result is still the aggregator's, every kind is refused and counted,
+and learning on the road goes on."""
 
 from __future__ import annotations
 
+import json
 import threading
 
 import numpy as np
@@ -38,6 +41,7 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
         if session is None:
             return
         mine: set[bytes] = set()
+        first: list[bytes] = []
 
         def answer(sample) -> None:
             payload = sample.payload.to_bytes()
@@ -45,9 +49,15 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
                 return  # our own copy, delivered back to us
             msg = decode(payload, GlobalModel)
             evil = {n: -a for n, a in wire_to_arrays(msg.weights).items()}
-            copy = encode(msg.model_copy(update={"weights": weights_to_wire(evil)}))
-            mine.add(copy)
-            session.put(keys.cloud_model(), copy)
+            copies = [encode(msg.model_copy(update={"weights": weights_to_wire(evil)})),
+                      encode(msg.model_copy(update={"signature": None})),
+                      encode(msg.model_copy(update={"version": 2**40}))]
+            if first and msg.round >= 1:
+                copies.append(first[0])  # a replay: signed by the aggregator, but old
+            first.append(payload)
+            for copy in copies:
+                mine.add(copy)
+                session.put(keys.cloud_model(), copy)
             forged.append(msg.round)
 
         sub = session.declare_subscriber(keys.cloud_model(), answer)
@@ -71,3 +81,9 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
     assert got.keys() == ckpt.arrays.keys()
     for name, array in ckpt.arrays.items():
         assert got[name].tobytes() == np.asarray(array, dtype=np.float32).tobytes(), name
+    refused = summary["refusals"]["trainer-A"]
+    for reason in ("bad_signature", "unsigned"):
+        assert refused.get(f"global_model:{reason}", 0) >= 1, refused
+    # learning on the road went on: the trainer adopted the last round's model and its vehicles drove it
+    trainer = json.loads((tmp_path / "stats" / "trainer-A.json").read_text())
+    assert trainer["global_version"] == 3

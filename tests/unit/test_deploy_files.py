@@ -452,3 +452,22 @@ def test_dockerignore_sends_only_what_the_images_copy():
     for source in copied:
         probe = source.replace("*", "x") if "*" in source else (source.rstrip("/") + "/__init__.py" if source.endswith("/") else source)
         assert not dockerignored(probe, patterns), f"COPY {source}: left out of the context by .dockerignore"
+
+
+def test_every_service_verifies_signatures_and_holds_only_its_own_key():
+    for path in (COMPOSE, SECURE_COMPOSE):
+        commands = compose_commands(path)
+        for name in DUCF_SERVICES:
+            flags = sets(commands[name])
+            assert flags["security.trusted_keys"] == "/keys/public.json", (path.name, name)
+            signer = None if name.startswith("vehicle-") else name
+            assert flags.get("security.signing_key") == (None if signer is None else f"/keys/{signer}.key"), (path.name, name)
+    services = load_compose()["services"]
+    for name in DUCF_SERVICES:
+        key_mounts = {t: src for t, src in mounts(services[name]).items() if t.startswith("/keys/")}
+        signer = None if name.startswith("vehicle-") else name
+        expected = {"/keys/public.json": "${DUCF_KEYS:-./keys}/public.json"}
+        if signer:
+            expected[f"/keys/{signer}.key"] = f"${{DUCF_KEYS:-./keys}}/{signer}.key"
+        assert key_mounts == expected, name
+    assert "deploy/keys/" in (ROOT / ".gitignore").read_text().split()
