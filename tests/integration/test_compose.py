@@ -240,7 +240,7 @@ def test_every_image_runs_every_command_it_ships(engine, image):
     help_text = run("ducf", "--help")
     assert help_text.returncode == 0, help_text.stderr
     lean = image == "ducf-lean:local"
-    shipped = {"sim", "vehicle", "aggregator", "router", "status", "health", "chaos", "eval"} | (set() if lean else {"up", "trainer", "experiment"})
+    shipped = {"sim", "vehicle", "aggregator", "router", "status", "health", "keys", "chaos", "eval"} | (set() if lean else {"up", "trainer", "experiment"})
     listed = {name for name in shipped | {"up", "trainer", "experiment"} if f" {name} " in help_text.stdout}
     assert listed == shipped, f"{image} lists {sorted(listed)}"
     # every shipped command starts (its module imports, its options parse) in one container

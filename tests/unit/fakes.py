@@ -27,3 +27,16 @@ class FakePayload:
 class FakeSample:
     def __init__(self, key: str, data: bytes) -> None:
         self.key_expr, self.payload = key, FakePayload(data)
+
+
+class LengthOnlyPayload:
+    """A payload of a given length whose bytes must never be copied out (a zenoh.ZBytes over its kind's cap)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+
+    def __len__(self) -> int:
+        return self.size
+
+    def to_bytes(self) -> bytes:
+        raise AssertionError("an oversized payload was copied before its length was checked")

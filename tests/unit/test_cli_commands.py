@@ -61,7 +61,7 @@ def test_a_command_whose_packages_are_missing_is_hidden_and_refuses_with_one_lin
     assert cli.COMMANDS["trainer"].missing() == ["torch"] and cli.COMMANDS["vehicle"].missing() == []
     listed = cli.LazyCommands().list_commands(None)
     assert "trainer" not in listed and "up" not in listed and "experiment" not in listed
-    assert {"vehicle", "aggregator", "router", "status", "health", "sim", "eval", "chaos"} <= set(listed)
+    assert {"vehicle", "aggregator", "router", "status", "health", "keys", "sim", "eval", "chaos"} <= set(listed)
     r = CliRunner().invoke(cli.app, ["trainer", "--intersection", "A", "--density", "300"])
     assert r.exit_code == 2
     assert "torch" in r.output and "trainer image" in r.output

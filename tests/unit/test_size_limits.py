@@ -23,25 +23,12 @@ from common.wire_limits import TRANSPORT_MAX_MESSAGE_SIZE, limits_from_config, w
 from common.zenoh_session import make_config, router_config
 from deploy import secure_profile
 from edge_trainer.daemon import EdgeTrainer
-from tests.unit.fakes import FakeSample, FakeSession
+from tests.unit.fakes import FakeSample, FakeSession, LengthOnlyPayload
 from vehicle_interactor.daemon import VehicleInteractor
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN = "0123456789abcdef"
 LIMITS = wire_limits()
-
-
-class NoCopyPayload:
-    """A payload whose bytes must never be copied out (as a zenoh.ZBytes of that length)."""
-
-    def __init__(self, size: int) -> None:
-        self.size = size
-
-    def __len__(self) -> int:
-        return self.size
-
-    def to_bytes(self) -> bytes:
-        raise AssertionError("an oversized payload was copied before its size was checked")
 
 
 def config(tmp_path):
@@ -65,7 +52,7 @@ def test_every_kind_has_a_cap_above_its_largest_legitimate_message():
 @pytest.mark.parametrize("kind,cls", [("global_model", GlobalModel), ("clock", Clock), ("experience_batch", ExperienceBatch)])
 def test_an_oversized_payload_is_refused_before_it_is_copied(kind, cls):
     rejects = RejectCounter(limits=LIMITS)
-    assert rejects.decode(NoCopyPayload(LIMITS[kind].max_bytes + 1), cls, kind) is None
+    assert rejects.decode(LengthOnlyPayload(LIMITS[kind].max_bytes + 1), cls, kind) is None
     assert rejects.snapshot() == {f"{kind}:oversize": 1}
 
 

@@ -20,13 +20,14 @@ from cloud_aggregator.daemon import CloudAggregator
 from common import keys
 from common.codec import encode, weights_to_wire
 from common.config import load_config
-from common.messages import Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
+from common.messages import EXPERIENCE_RECORD, Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
 from common.policy import expected_shapes
 from common.runtime import StopFlag
 from common.validation import Bounds, experience_row_problems
+from common.wire_limits import limits_from_config
 from edge_trainer.daemon import EdgeTrainer
 from vehicle_interactor.daemon import VehicleInteractor
-from tests.unit.fakes import FakeSample, FakeSession
+from tests.unit.fakes import FakePayload, FakeSample, FakeSession, LengthOnlyPayload
 
 RUN = "0123456789abcdef"
 EXTREME = st.one_of(
@@ -215,3 +216,72 @@ def test_vehicle_uses_only_plausible_models_and_thresholds(tmp_path, thresholds,
     if vi.policy is not None:
         out = vi.policy(np.zeros((3, 24), dtype=np.float32))
         assert np.isfinite(out).all() and (np.abs(out) <= 3).all()
+
+
+# ------------------------------------------------------------------------------ limits before decoding
+
+HOSTILE = st.one_of(
+    st.builds(lambda n: ("oversize", n), st.sampled_from([1, 1000, 10**6, 6 * 1024 * 1024])),  # bytes past the kind's cap
+    st.builds(lambda n: ("bomb", msgpack.packb({str(i): None for i in range(n)})), st.integers(33, 5000)),
+    st.builds(lambda n: ("bomb", msgpack.packb([None] * n)), st.integers(10_001, 20_000)),
+    st.builds(lambda n: ("long_id", n), st.integers(65, 200_000)),
+)
+
+
+@SUITE
+@given(attacks=st.lists(HOSTILE, min_size=1, max_size=6))
+def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_memory(tmp_path, attacks):
+    """Each subscriber of each tier, fed payloads over its kind's cap, msgpack bombs and 65+ character ids:
+    nothing raises, nothing is taken, every one is counted, and no oversized payload is even copied."""
+    import resource
+
+    cfg = config(tmp_path)
+    trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
+    vi = VehicleInteractor(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
+    ca = CloudAggregator(cfg, FakeSession(), StopFlag(install=False))
+    trainer.run_id, trainer.last_round = RUN, 0
+    ca.open_round, ca.alive_trainers = 0, {"A"}
+
+    class Sample:
+        def __init__(self, key, payload):
+            self.key_expr, self.payload = key, payload
+
+    limits = limits_from_config(cfg)
+    single = 64 * EXPERIENCE_RECORD.itemsize  # what a vehicle key may carry before it is refused unread
+    # (callback, its refusal counter, the kind's byte cap)
+    subscribers = [
+        (lambda p: trainer.on_experience(Sample(keys.experience("A", "v1"), p)), trainer.rejects, single),
+        (lambda p: trainer.on_experience_batch(Sample(keys.experience_batch("A"), p)), trainer.rejects,
+         limits["experience_batch"].max_bytes),
+        (lambda p: trainer.on_clock(Sample(keys.edge_clock("A"), p)), trainer.rejects, limits["clock"].max_bytes),
+        (trainer.on_round, trainer.rejects, limits["round_start"].max_bytes),
+        (trainer.on_global, trainer.rejects, limits["global_model"].max_bytes),
+        (vi.on_model, vi.rejects, limits["edge_model"].max_bytes), (vi.on_threshold, vi.rejects, limits["threshold"].max_bytes),
+        (vi.on_global, vi.rejects, limits["global_model"].max_bytes),
+        (lambda p: ca.on_update(Sample(keys.cloud_update("A"), p)), ca.rejects, limits["local_update"].max_bytes),
+    ]
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        for what, value in attacks:
+            for callback, rejects, cap in subscribers:
+                if what == "oversize":
+                    payload = LengthOnlyPayload(cap + value)
+                elif what == "long_id":  # a batch and a clock from an id far past 64 characters
+                    payload = msgpack.packb({"schema_version": 2, "kind": "clock", "run_id": RUN, "intersection": "x" * value,
+                                             "sim_time": 1.0, "generated": 1, "uploaded": 1})
+                else:
+                    payload = value
+                if not isinstance(payload, LengthOnlyPayload):
+                    payload = FakePayload(payload)
+                counted = rejects.total()
+                callback(payload)  # must never raise
+                assert rejects.total() == counted + 1, (what, rejects.snapshot())
+        assert not trainer.inbox_vehicles and trainer.pending_round is None and trainer.pending_global is None
+        assert vi.policy is None and vi.threshold is None and not ca.results
+        for label in {**trainer.rejects.snapshot(), **vi.rejects.snapshot(), **ca.rejects.snapshot()}:
+            assert label.split(":")[1] in ("oversize", "too_many_items", "not_msgpack", "wrong_kind", "wire_form", "schema",
+                                           "not_a_map", "unknown_kind", "too_large"), label
+    finally:
+        trainer.store.close()
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mb < 150, f"refusing grew the peak RSS by {grown_mb:.0f} MB"
