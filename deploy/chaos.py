@@ -4,7 +4,7 @@ It joins a router like any client, listens to the live DUCF traffic it can see, 
 the same keys what an attacker or a buggy peer could send: *valid-looking extremes* (copies of live
 messages that still decode — checksums recomputed — with values such as round 10⁹, rule action
 1e39, density 1e308, clocks at 1e300, weights scaled 10⁴ or sign-flipped, a foreign run id) and
-*garbage* (truncated, bit-flipped, NaN-laden, 8 MB blobs) and *limit attacks* (:func:`limit_attack`:
+*garbage* (truncated, bit-flipped, NaN-laden, 4 MB blobs) and *limit attacks* (:func:`limit_attack`:
 payloads over their kind's cap, msgpack bombs, 60 kB ids, forged and replayed models, versions of
 2⁴⁰). The mutations are pure functions of a payload and a generator; the runner stops by itself after
 ``count`` messages or ``seconds``, is capped in count, rate and size, and refuses a router that is not
@@ -89,7 +89,7 @@ def extreme_copy(payload: bytes, rng: random.Random) -> bytes | None:
 
 
 def garbage_copy(payload: bytes, rng: random.Random) -> bytes:
-    """A payload that must not decode: truncated, bit-flipped, NaN-laden, or an 8 MB blob."""
+    """A payload that must not decode: truncated, bit-flipped, NaN-laden, or a 4 MB blob."""
     how = rng.randrange(5)
     if how == 0:
         return payload[: rng.randrange(max(len(payload), 1))]
@@ -105,8 +105,8 @@ def garbage_copy(payload: bytes, rng: random.Random) -> bytes:
         except Exception:
             pass
         return b"\xc1"
-    if how == 3:
-        return rng.randbytes(8 * 1024 * 1024)
+    if how == 3:  # over every kind's cap, under Zenoh's 8 MiB transport limit (common/wire_limits.py)
+        return rng.randbytes(4 * 1024 * 1024)
     return rng.randbytes(rng.randrange(1, 512))
 
 
@@ -171,6 +171,17 @@ class HostilePeer:
                     self.older[kind] = self.templates[kind][1]
                 self.templates[kind] = (key, sample.payload.to_bytes())
 
+    def learn_served(self, timeout_s: float = 1.0) -> None:
+        """Also learn what the daemons serve (the open round, the newest models and thresholds), so the attack
+        covers the round key from its start instead of from the next round on."""
+        for key in (keys.CLOUD_ROUND, keys.cloud_model(), "ducf/edge/*/model", "ducf/edge/*/threshold"):
+            try:
+                for reply in self.session.get(key, timeout=timeout_s):
+                    if reply.ok is not None:
+                        self.learn(reply.ok)
+            except Exception as exc:  # a router that refuses the query (an ACL): learn from the traffic alone
+                log.debug("chaos: get %s failed: %s", key, exc)
+
     def send_one(self) -> bool:
         with self._lock:
             if not self.templates:
@@ -182,21 +193,32 @@ class HostilePeer:
             if made is None:
                 return False
             key, data, attack = made
-            self.session.put(key, data[:MAX_CHAOS_BYTES])
+            if not self._put(key, data):
+                return False
             self.sent["limits"] += 1
             self.attacks[attack] = self.attacks.get(attack, 0) + 1
             return True
         extreme = self.rng.random() < self.extreme_share
         data = extreme_copy(payload, self.rng) if extreme else garbage_copy(payload, self.rng)
-        if data is None:
+        if data is None or not self._put(key, data):
             return False
-        self.session.put(key, data[:MAX_CHAOS_BYTES])
         self.sent["extreme" if extreme else "garbage"] += 1
         return True
+
+    def _put(self, key: str, data: bytes) -> bool:
+        """Publish; a put the session refuses (a key that is no key expression, a payload over the transport's
+        limit) is counted as refused by the transport and the attack goes on."""
+        try:
+            self.session.put(key, data[:MAX_CHAOS_BYTES])
+            return True
+        except Exception:  # zenoh.ZError
+            self.sent["transport_refused"] = self.sent.get("transport_refused", 0) + 1
+            return False
 
     def run(self, count: int, seconds: float, rate_hz: float, stop: Callable[[], bool] = lambda: False) -> dict:
         """Send up to ``count`` messages at ``rate_hz`` for at most ``seconds``; returns what was sent."""
         sub = self.session.declare_subscriber("ducf/**", self.learn)
+        self.learn_served()
         deadline = time.monotonic() + seconds
         try:
             while sum(self.sent.values()) < count and time.monotonic() < deadline and not stop():

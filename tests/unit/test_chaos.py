@@ -31,8 +31,12 @@ def test_extreme_copies_still_decode_and_garbage_does_not():
         assert len(decode_experiences(extreme_copy(record, rng))) == 1
         bad = garbage_copy(clock, rng)
         if bad != clock:
-            with pytest.raises(CodecError):
+            try:
                 decode(bad, Clock)
+            except CodecError:
+                continue
+            # one flipped bit inside a number can still decode: that copy is the semantic checks' business
+            assert len(bad) == len(clock) and sum(a != b for a, b in zip(bad, clock)) == 1
     assert passed_schema > 15  # valid-looking messages with absurd values: the semantic checks' business
 
 
