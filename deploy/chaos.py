@@ -217,7 +217,10 @@ class HostilePeer:
 
     def run(self, count: int, seconds: float, rate_hz: float, stop: Callable[[], bool] = lambda: False) -> dict:
         """Send up to ``count`` messages at ``rate_hz`` for at most ``seconds``; returns what was sent."""
-        sub = self.session.declare_subscriber("ducf/**", self.learn)
+        import zenoh
+
+        # remote samples only: the peer must not learn (and then mutate) its own attacks
+        sub = self.session.declare_subscriber("ducf/**", self.learn, allowed_origin=zenoh.Locality.REMOTE)
         self.learn_served()
         deadline = time.monotonic() + seconds
         try:
