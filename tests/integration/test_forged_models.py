@@ -52,8 +52,8 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
             copies = [encode(msg.model_copy(update={"weights": weights_to_wire(evil)})),
                       encode(msg.model_copy(update={"signature": None})),
                       encode(msg.model_copy(update={"version": 2**40}))]
-            if first and msg.round >= 1:
-                copies.append(first[0])  # a replay: signed by the aggregator, but old
+            if first and msg.round >= 2:
+                copies.append(first[0])  # a replay of round 0's model: signed by the aggregator, but old
             first.append(payload)
             for copy in copies:
                 mine.add(copy)
@@ -82,7 +82,7 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
     for name, array in ckpt.arrays.items():
         assert got[name].tobytes() == np.asarray(array, dtype=np.float32).tobytes(), name
     refused = summary["refusals"]["trainer-A"]
-    for reason in ("bad_signature", "unsigned"):
+    for reason in ("bad_signature", "unsigned", "older_version"):  # forged, unsigned, replayed
         assert refused.get(f"global_model:{reason}", 0) >= 1, refused
     # learning on the road went on: the trainer adopted the last round's model and its vehicles drove it
     trainer = json.loads((tmp_path / "stats" / "trainer-A.json").read_text())
