@@ -19,7 +19,7 @@ import logging
 import threading
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from typing import Any, TypeVar
 
 import msgpack
@@ -48,10 +48,7 @@ class WireLimit:
 
     def widest(self, other: "WireLimit") -> "WireLimit":
         """The limit of a receiver that takes either kind."""
-        return WireLimit(*(max(a, b) for a, b in zip(self.astuple(), other.astuple())))
-
-    def astuple(self) -> tuple[int, ...]:
-        return (self.max_bytes, self.max_map_len, self.max_array_len, self.max_str_len, self.max_bin_len)
+        return WireLimit(*(max(a, b) for a, b in zip(astuple(self), astuple(other))))
 
 
 class CodecError(ValueError):
@@ -111,14 +108,11 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
     """
     expected_types = expected if isinstance(expected, tuple) else (expected,)
     cap = max_bytes if limit is None else min(max_bytes, limit.max_bytes)
-    try:
-        size = len(payload)
-    except TypeError:
-        size = None
+    size = len(payload) if hasattr(payload, "__len__") else None  # bytes and zenoh.ZBytes: before any copy
     if size is not None and size > cap:
         raise CodecError(f"payload of {size} bytes exceeds the limit of {cap} bytes", "oversize")
     data = _as_bytes(payload)
-    if len(data) > cap:
+    if size is None and len(data) > cap:
         raise CodecError(f"payload of {len(data)} bytes exceeds the limit of {cap} bytes", "oversize")
     bounds = {} if limit is None else dict(max_map_len=limit.max_map_len, max_array_len=limit.max_array_len,
                                            max_str_len=limit.max_str_len, max_bin_len=limit.max_bin_len, max_ext_len=0)

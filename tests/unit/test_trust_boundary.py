@@ -279,7 +279,7 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
         assert not trainer.inbox_vehicles and trainer.pending_round is None and trainer.pending_global is None
         assert vi.policy is None and vi.threshold is None and not ca.results
         for label in {**trainer.rejects.snapshot(), **vi.rejects.snapshot(), **ca.rejects.snapshot()}:
-            assert label.split(":")[1] in ("oversize", "too_many_items", "not_msgpack", "wrong_kind", "wire_form", "schema",
+            assert label.split(":")[1] in ("oversize", "too_many_items", "not_msgpack", "wrong_kind", "wire_form", "wire_version", "schema",
                                            "not_a_map", "unknown_kind", "too_large"), label
     finally:
         trainer.store.close()
