@@ -171,7 +171,7 @@ class HostilePeer:
                     self.older[kind] = self.templates[kind][1]
                 self.templates[kind] = (key, sample.payload.to_bytes())
 
-    def learn_served(self, timeout_s: float = 1.0) -> None:
+    def learn_served(self, timeout_s: float = 0.3) -> None:
         """Also learn what the daemons serve (the open round, the newest models and thresholds), so the attack
         covers the round key from its start instead of from the next round on."""
         for key in (keys.CLOUD_ROUND, keys.cloud_model(), "ducf/edge/*/model", "ducf/edge/*/threshold"):

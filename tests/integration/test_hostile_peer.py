@@ -32,7 +32,9 @@ def test_federation_survives_a_hostile_peer(tmp_path):
 
     thread = threading.Thread(target=attack, daemon=True)
     thread.start()
-    summary = run_up([("A", 300.0), ("B", 2100.0)], tmp_path, [*FAST, "federation.rounds=4"], port=port,
+    # 8 short rounds: the federation outlives the attack (1,500 messages at 150 a second), so every kind the
+    # peer learns is copied while the tier that takes it is still there
+    summary = run_up([("A", 300.0), ("B", 2100.0)], tmp_path, [*FAST, "federation.rounds=8"], port=port,
                      evaluate_seconds=40, evaluate_seeds=2, progress=False, watcher=watcher)
     thread.join(130)
     run = chaos["run"]
@@ -41,7 +43,7 @@ def test_federation_survives_a_hostile_peer(tmp_path):
     assert int(sent["extreme"]) + int(sent["garbage"]) >= 300, run.stdout
     attacked = set(sent["kinds"].split(","))  # each key kind the peer learned got about 1/len(attacked) of its messages
 
-    assert sorted({r["round"] for r in summary["rounds"]}) == [0, 1, 2, 3]  # every round completed
+    assert sorted({r["round"] for r in summary["rounds"]}) == list(range(8))  # every round completed
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
     stats = {name: __import__("json").loads((tmp_path / "stats" / f"{name}.json").read_text())
              for name in ("aggregator", "trainer-A", "trainer-B", "vehicle-A", "vehicle-B")}
@@ -55,7 +57,7 @@ def test_federation_survives_a_hostile_peer(tmp_path):
         assert refused(stats["vehicle-A"], "threshold") + refused(stats["vehicle-B"], "threshold") > 0
     for x in ("A", "B"):
         assert stats[f"trainer-{x}"]["run_id"] == stats["aggregator"]["run_id"]  # nobody was moved to a forged run
-        assert stats[f"trainer-{x}"]["last_round"] == 3
+        assert stats[f"trainer-{x}"]["last_round"] == 7
 
     final = read_model_message(summary["global_model"])  # the aggregator's checkpoint, not the wire
     arrays = wire_to_arrays(final.weights)
