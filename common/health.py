@@ -16,12 +16,13 @@ stuck) and the daemon is *ready* for its role:
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
 import time
 from pathlib import Path
+
+from common.runtime import write_json
 
 HEALTH_FILE_ENV = "DUCF_HEALTH_FILE"
 WRITE_EVERY_S = 5.0
@@ -48,13 +49,6 @@ def readiness_problem(stats: object, age_s: float, max_age_s: float = DEFAULT_MA
     return f"unknown role {role!r}"
 
 
-def write_atomically(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, default=str))
-    os.replace(tmp, path)
-
-
 class HealthWriter:
     """Rewrites ``path`` with ``stats()`` every ``every_s`` seconds on a daemon thread until ``close()``."""
 
@@ -69,7 +63,7 @@ class HealthWriter:
     def _loop(self) -> None:
         while True:
             try:
-                write_atomically(self.path, {**self.stats(), **self.process})
+                write_json(self.path, {**self.stats(), **self.process})
             except Exception as exc:  # best effort: a failed write shows as a stale file
                 log.debug("health file not written: %s", exc)
             if self._stop.wait(self.every_s):

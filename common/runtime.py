@@ -19,7 +19,6 @@ from typing import Annotated, Any, Optional
 import typer
 
 from common.config import ConfigError, DUCFConfig, load_config, split_override
-from common.health import clear_health_file, start_health_writer
 
 # Exit codes that mean something to an operator or a supervisor.
 EXIT_OK = 0
@@ -258,6 +257,8 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     if os.environ.get("DUCF_DRY_RUN"):  # the command line and config are valid: stop before connecting
         event(logger, "dry_run", daemon=name)
         return
+    from common.health import clear_health_file, start_health_writer  # health writes with write_json below
+
     clear_health_file()
     stop = StopFlag(exit_grace_s=STOP_GRACE_S)
     session = open_with_retry(cfg, stop, connect_timeout_s, logger)

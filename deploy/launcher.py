@@ -231,10 +231,7 @@ def final_global_model(checkpoint_dir: Path, cfg) -> GlobalModel | None:
     ckpt = load_latest_checkpoint(checkpoint_dir, expected_shapes(cfg.learning.hidden), cfg.limits.max_weight_abs)
     if ckpt is None:
         return None
-    run_id = ckpt.extra.get("run_id")
-    if not isinstance(run_id, str):
-        run_id = (checkpoint_dir / "run_id").read_text().strip()
-    return GlobalModel(run_id=run_id, round=ckpt.round, version=ckpt.version, weights=weights_to_wire(ckpt.arrays),
+    return GlobalModel(run_id=ckpt.extra["run_id"], round=ckpt.round, version=ckpt.version, weights=weights_to_wire(ckpt.arrays),
                        strategy=ckpt.strategy, state_features=cfg.state.features)
 
 
