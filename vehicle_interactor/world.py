@@ -1,6 +1,10 @@
 """A batch of intersections stepped together: arrivals, entry, state, action, Eq. 1, collisions, exits.
 
-`World.step` reads top to bottom as one step of the simulation. Everything heavy is a pure function
+`World.step` reads top to bottom as one step of the simulation: `observe` (arrivals, entry, every
+controlled vehicle's state and the rule's action), the driving mode's choice of action, `advance`
+(Eq. 1, collisions, exits). `observe` and `advance` are public so that an outside controller (the
+PettingZoo and Gymnasium environments of `vehicle_interactor.env`) can give some vehicles their
+accelerations through the same action path as the driving modes. Everything heavy is a pure function
 over (intersection, lane, slot) arrays from this package (`cyber_lane`, `rule`, `physics`, `metrics`);
 the World only keeps the state. Two engines step it: ``numpy`` calls those functions (the reference,
 easy to read), ``compiled`` (the default) calls their compiled equivalents in `kernels`, which give
@@ -15,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
+from common.messages import STATE_DIM
 from vehicle_interactor.arrivals import ArrivalProcess
 from vehicle_interactor.cyber_lane import FEATURES_PER_VEHICLE, FrontBack, cyber_lane, cyber_lane_state, reservation_features
 from vehicle_interactor.fleet import Fleet
@@ -35,10 +40,37 @@ class StepExperience:
 
     intersection: np.ndarray  # (n,) int
     vehicle_id: np.ndarray  # (n,) int64
-    state: np.ndarray  # (n, 24) float32
+    state: np.ndarray | None  # (n, 24) float32; None from observe(want_state=False)
     rule_action: np.ndarray  # (n,)
     model_action: np.ndarray | None  # (n,) or None when no model ran
     time: float
+    lane: np.ndarray | None = None  # (n,) int, set by observe()
+
+
+@dataclass
+class StepOutcome:
+    """What `World.advance` did to each vehicle of the observation it acted on, row for row."""
+
+    where: tuple[np.ndarray, np.ndarray, np.ndarray]  # (intersection, lane, slot); entries reuse slots at the next observe
+    position: np.ndarray  # (n,) m, after the step
+    velocity: np.ndarray  # (n,) m/s
+    acceleration: np.ndarray  # (n,) effective, m/s²
+    command: np.ndarray  # (n,) the executed action, clipped to [a_min, a_max]
+    jerk: np.ndarray  # (n,) (acceleration − acceleration before) / T, m/s³: what the discomfort metric squares
+    collided: np.ndarray  # (n,) bool: in a collision at least once, this step included
+    new_collision: np.ndarray  # (n,) bool: first collision in this step
+    exited: np.ndarray  # (n,) bool: passed the exit in this step; the world no longer controls it
+
+
+@dataclass
+class _Pending:
+    """An observation waiting for its actions: who the rows are, on which fleet (numpy: the used slots)."""
+
+    now: float
+    k: int  # Fleet.used_slots at the observation
+    egos: tuple[np.ndarray, np.ndarray, np.ndarray]
+    fleet: Fleet
+    raw_egos: np.ndarray | None = None  # compiled engine: the kernels' (3, n) int64 egos
 
 
 class World:
@@ -92,6 +124,7 @@ class World:
         self.shield_stats = [0, 0, 0]  # mode dagger: model-driven vehicle steps, all vehicle steps, shield take-overs
         self.trajectory: list[np.ndarray] | None = [] if record_trajectory else None
         self.vehicle_log: list[tuple] | None = [] if record_trajectory else None
+        self._pending: _Pending | None = None  # set by observe(), consumed by advance()
 
     # ------------------------------------------------------------------ time
     @property
@@ -110,20 +143,69 @@ class World:
             raise ValueError(f"unknown driving mode {mode!r}; expected one of {', '.join(MODES)}")
         if mode != "rule" and model is None:
             raise ValueError(f"mode {mode!r} needs a model")
+        needs_state = want_experience or mode != "rule"
+        seen = self.observe(want_state=needs_state)
+        n = seen.vehicle_id.size
+        if n == 0:
+            self._advance(np.zeros(0))
+            return None
+        a_model = None
+        if needs_state and model is not None:
+            a_model = np.asarray(model(seen.state), dtype=float).reshape(-1)
+        seen.model_action = a_model
+        if mode != "rule" and a_model is None:
+            a_model = np.zeros(n)
+        action = mix_actions(mode, seen.rule_action, a_model, self.config.learning.mix_epsilon)
+        if mode == "dagger":
+            p = self._pending
+            action = self._dagger(p.fleet, p.egos, p.now, a_model, seen.rule_action, model_share)
+        self._advance(action)
+        return seen if want_experience else None
+
+    def observe(self, want_state: bool = True) -> StepExperience:
+        """The first half of a step: arrivals join the queues, ready vehicles enter, and every controlled
+        vehicle's state (`want_state`) and rule action are computed, rows in `np.nonzero(fleet.active)`
+        order. Exactly one `advance` must follow before the next `observe` or `step`."""
+        if self._pending is not None:
+            raise RuntimeError("observe() again before advance(): every observation is acted on exactly once")
         now = self.time
         self._admit_arrivals(now)
         if self.engine == "compiled":
-            return self._step_compiled(now, mode, model, want_experience, model_share)
-        self._enter_vehicles(now)
-        k = self.fleet.used_slots()
-        experience = None
-        fleet = self.fleet.view(k)
-        if k:
-            experience = self._act(fleet, now, mode, model, want_experience, model_share)
+            state, a_rule = self._observe_compiled(now, want_state)
+        else:
+            state, a_rule = self._observe_numpy(now, want_state)
+        p = self._pending
+        return StepExperience(p.egos[0], p.fleet.vehicle_id[p.egos], state, a_rule, None, now, p.egos[1])
+
+    def advance(self, action: np.ndarray) -> StepOutcome:
+        """The second half of a step: every row of the last observation executes its acceleration (one
+        per row, clipped to [a_min, a_max] like any mode's), then collisions and exits. The outcome is
+        read from the fleet right after the step, before the next entries can reuse an exited slot."""
+        p = self._pending
+        if p is None:
+            raise RuntimeError("advance() needs an observe() first")
+        action = np.asarray(action, dtype=float).reshape(-1)
+        if action.size != p.egos[0].size:
+            raise ValueError(f"advance needs one action per observed vehicle ({p.egos[0].size}), got {action.size}")
+        f, at = p.fleet, p.egos
+        was_collided, was_accelerating = f.collided[at], f.acceleration[at]  # fancy indexing copies
+        self._advance(action)
+        collided, acceleration = f.collided[at], f.acceleration[at]
+        return StepOutcome(at, f.position[at], f.velocity[at], acceleration, f.last_action[at],
+                           (acceleration - was_accelerating) / self.world.dt, collided, collided & ~was_collided, ~f.active[at])
+
+    def _advance(self, action: np.ndarray) -> None:
+        p, self._pending = self._pending, None
+        if p is None:
+            raise RuntimeError("advance() needs an observe() first")
+        if self.engine == "compiled":
+            self._advance_compiled(p, action)
+            return
+        if p.k:
+            self._move(p.fleet, action)
         self.step_index += 1
-        if k:
-            self._collide_and_exit(fleet, self.time)
-        return experience
+        if p.k:
+            self._collide_and_exit(p.fleet, self.time)
 
     def run(self, seconds: float, mode: str = "rule", model: Model | None = None) -> list[dict]:
         for _ in range(int(round(seconds / self.world.dt))):
@@ -212,36 +294,29 @@ class World:
         self.queued -= bs.size
         count_entries(self.tally, np.bincount(bs, minlength=self.batch))
 
-    def _act(self, fleet: Fleet, now: float, mode: str, model: Model | None, want_experience: bool,
-             model_share: float) -> StepExperience | None:
+    def _observe_numpy(self, now: float, want_state: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        """observe() on the numpy reference: entry, then the cyber lane that the rule and the state share."""
         w, r = self.world, self.rule
-        needs_state = want_experience or mode != "rule"
-        view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter)  # the rule and the state both read it
-        a_rule = rule_action(fleet, now, w, r, view)
-        active = fleet.active
-        a_model = None
-        experience = None
-        if needs_state:
+        self._enter_vehicles(now)
+        k = self.fleet.used_slots()
+        fleet = self.fleet.view(k)
+        egos = np.nonzero(fleet.active)
+        self._pending = _Pending(now, k, egos, fleet)
+        if not k:
+            return (np.zeros((0, STATE_DIM), dtype=np.float32) if want_state else None), np.zeros(0)
+        view = cyber_lane(fleet, w.conflict_offset, r.arrival_time_filter)
+        a_rule = rule_action(fleet, now, w, r, view)[egos]
+        flat_state = None
+        if want_state:
             flat_state = cyber_lane_state(fleet, w.conflict_offset, self.config.state.n_neighbors, self.config.state.pad_gap, view=view)
             self._add_reservation(flat_state, fleet, view.egos, now)
-            if model is not None and flat_state.shape[0]:
-                a_model = np.zeros(active.shape)
-                a_model[active] = np.asarray(model(flat_state), dtype=float).reshape(-1)
-            if want_experience:
-                experience = StepExperience(
-                    intersection=np.nonzero(active)[0],
-                    vehicle_id=fleet.vehicle_id[active],
-                    state=flat_state,
-                    rule_action=a_rule[active],
-                    model_action=None if a_model is None else a_model[active],
-                    time=now,
-                )
-        if mode != "rule" and a_model is None:
-            a_model = np.zeros(active.shape)
-        action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
-        if mode == "dagger":
-            action = action.copy()
-            action[active] = self._dagger(fleet, np.nonzero(active), now, a_model[active], a_rule[active], model_share)
+        return flat_state, a_rule
+
+    def _move(self, fleet: Fleet, executed: np.ndarray) -> None:
+        """Eq. 1 and the jerk tally for the active slots of `fleet`, under one action per active slot."""
+        w, active = self.world, fleet.active
+        action = np.zeros(active.shape)
+        action[active] = executed
         position, velocity, acceleration, command = kinematics(fleet.position, fleet.velocity, action, w)
         jerk = jerk_squared(acceleration, fleet.acceleration, w.dt)
         for name, value in (
@@ -254,7 +329,6 @@ class World:
         fleet.jerk_sq_sum += np.where(active, jerk, 0.0)
         fleet.steps += active
         self.vehicle_steps += int(active.sum())
-        return experience
 
     def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray, share: float) -> np.ndarray:
         """Mode dagger's action per ego: the model's for its share of vehicles, unless the shield takes over."""
@@ -278,7 +352,7 @@ class World:
 
     def _collide_and_exit(self, fleet: Fleet, now: float) -> None:
         w = self.world
-        hit = colliding(fleet, w)
+        hit = self._collisions(fleet)
         count_new_collisions(self.tally, hit & ~fleet.collided)
         fleet.collided |= hit
         if self.trajectory is not None:
@@ -291,49 +365,45 @@ class World:
             fleet.active &= ~exiting
             fleet.plan_time[exiting] = np.nan
 
+    def _collisions(self, fleet: Fleet) -> np.ndarray:
+        """(B, 4, K) bool: who is in a collision after the step (the SUMO backend asks SUMO instead)."""
+        return colliding(fleet, self.world)
+
     # ------------------------------------------------------------------ the compiled engine
-    def _step_compiled(self, now: float, mode: str, model: Model | None, want_experience: bool,
-                       model_share: float) -> StepExperience | None:
-        """The same step as above through `kernels`: entry, then observe (state, rule), the model, advance."""
+    def _observe_compiled(self, now: float, want_state: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        """observe() through `kernels`: entry, then each ego's state and rule action in one pass."""
         if self.queued:
             self._enter_compiled(now)
-        f, needs_state, paper = self.fleet, want_experience or mode != "rule", self.rule.variant == "paper"
+        f, paper = self.fleet, self.rule.variant == "paper"
         k, egos, state, a_rule, front_back = self.kernels.observe(
             f.active, f.position, f.velocity, f.acceleration, f.last_action, f.plan_time,
-            now, self.params, self.config.state.n_neighbors, needs_state, paper,
+            now, self.params, self.config.state.n_neighbors, want_state, paper,
         )  # fmt: skip
-        self.step_index += 1
-        if not k:
-            return None
-        if needs_state:
-            self._add_reservation(state, f, egos, now)
-        if paper:
+        at = (egos[0], egos[1], egos[2])
+        self._pending = _Pending(now, k, at, f, egos)
+        if k and want_state:
+            self._add_reservation(state, f, at, now)
+        if k and paper:
             a_rule = self._paper_action(egos, front_back)
-        a_model = None
-        if needs_state and model is not None:
-            a_model = np.asarray(model(state), dtype=float).reshape(-1)
-        experience = None
-        if want_experience:
-            vehicle_id = f.vehicle_id[egos[0], egos[1], egos[2]]
-            experience = StepExperience(egos[0], vehicle_id, state, a_rule, a_model, now)
-        if mode != "rule" and a_model is None:
-            a_model = np.zeros(a_rule.shape)
-        action = mix_actions(mode, a_rule, a_model, self.config.learning.mix_epsilon)
-        if mode == "dagger":
-            action = self._dagger(f, (egos[0], egos[1], egos[2]), now, a_model, a_rule, model_share)
+        return (state if want_state else None), a_rule
+
+    def _advance_compiled(self, p: _Pending, action: np.ndarray) -> None:
+        """The same update as _move and _collide_and_exit, through `kernels.advance`."""
+        self.step_index += 1
+        if not p.k:
+            return
+        f, t, later = p.fleet, self.tally, self.time
         action = np.ascontiguousarray(action, dtype=float)
-        t, later = self.tally, self.time
         self.kernels.advance(
             f.active, f.position, f.velocity, f.acceleration, f.last_action, f.steps, f.jerk_sq_sum, f.collided,
-            f.arrival_time, f.plan_time, egos, action, k, later, self.params,
+            f.arrival_time, f.plan_time, p.raw_egos, action, p.k, later, self.params,
             t.collided, t.completed, t.velocity_sum, t.jerk_sum_sum, t.jerk_per_step_sum, self.exited,
         )  # fmt: skip
-        self.vehicle_steps += egos.shape[1]
+        self.vehicle_steps += p.raw_egos.shape[1]
         if self.trajectory is not None:
             self._record_rows(f, later, f.active | self.exited)
             if self.exited.any():
                 self.vehicle_log += self._vehicle_rows(f, self.exited, later)
-        return experience
 
     def _enter_compiled(self, now: float) -> None:
         while True:
