@@ -29,20 +29,25 @@ Network building (netconvert, XML) is not timed; ``wall_s`` covers the ``simulat
 
 from __future__ import annotations
 
-import shutil
-import subprocess
+import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # vehicle_interactor, when DUCF is not pip-installed
+
+from vehicle_interactor.sumo_network import APPROACHES, NetworkSpec, sumo_tool  # noqa: E402
+from vehicle_interactor.sumo_network import build_network as _build_network  # noqa: E402
+
 # --- the scenario's constants (mirroring common/config.py's WorldParams defaults) -----------------
 APPROACH_LENGTH = 150.0  # m, entry to junction centre
 EXIT_LENGTH = 50.0  # m, junction centre to the end of the exit leg
-LANE_OFFSET = 1.6  # m, half a lane width: opposite directions run side by side, right-hand traffic
-COPY_SPACING = 1000.0  # m between the centres of disconnected copies
+# m, lane centre line to the road's axis: the network the README's figures were measured on (a 3.2 m lane
+# spread to the right of a line 1.6 m off the axis); DUCF's world has 5 m, which SUMO's car following at an
+# unregulated junction cannot tell apart (vehicle_interactor/sumo_backend.py uses 5 m)
+LANE_OFFSET = 3.2
 DT = 0.1  # s
 HEADWAY_FLOOR = 1.0  # s
 JUNCTION_TYPE = "unregulated"
@@ -59,24 +64,6 @@ VTYPE = dict(
     speedFactor="1",  # SUMO's default draws a per-vehicle speed factor; DUCF has none
 )
 DEPART_SPEED = "10"
-
-
-@dataclass(frozen=True)
-class Approach:
-    """One straight movement: its name, entry direction (unit vector of travel) and lateral offset."""
-
-    name: str  # "n" = comes from the north, travels south
-    exit_name: str
-    dx: float
-    dy: float
-
-
-APPROACHES = (
-    Approach("n", "s", 0.0, -1.0),
-    Approach("s", "n", 0.0, 1.0),
-    Approach("e", "w", -1.0, 0.0),
-    Approach("w", "e", 1.0, 0.0),
-)
 
 
 # --- demand ----------------------------------------------------------------------------------------
@@ -106,85 +93,11 @@ def approach_rng(seed: int, junction: int, approach: int) -> np.random.Generator
 
 
 # --- network files ---------------------------------------------------------------------------------
-def _xy(x: float, y: float) -> str:
-    return f"{x:.2f},{y:.2f}"
-
-
-def _junction_xml(j: int, cx: float, cy: float) -> tuple[list[str], list[str], list[str]]:
-    """Nodes, edges and connections of copy ``j`` centred at (cx, cy).
-
-    Each movement is a straight line offset half a lane to the right of the centre line, drawn with
-    an explicit edge shape so the two directions of an arm lie side by side, not on top of each other.
-    """
-    c = f"j{j}_c"
-    nodes = [f'  <node id="{c}" x="{cx:.2f}" y="{cy:.2f}" type="{JUNCTION_TYPE}"/>']
-    edges, conns = [], []
-    for a in APPROACHES:
-        # lateral offset to the right of the direction of travel (dx, dy) is (dy, -dx)
-        ox, oy = cx + a.dy * LANE_OFFSET, cy - a.dx * LANE_OFFSET
-        start = (ox - a.dx * APPROACH_LENGTH, oy - a.dy * APPROACH_LENGTH)
-        mid = (ox, oy)
-        end = (ox + a.dx * EXIT_LENGTH, oy + a.dy * EXIT_LENGTH)
-        n_in, n_out = f"j{j}_{a.name}_in", f"j{j}_{a.exit_name}_out"
-        app, ext = f"j{j}_{a.name}_app", f"j{j}_{a.exit_name}_exit"
-        nodes.append(f'  <node id="{n_in}" x="{start[0]:.2f}" y="{start[1]:.2f}" type="dead_end"/>')
-        nodes.append(f'  <node id="{n_out}" x="{end[0]:.2f}" y="{end[1]:.2f}" type="dead_end"/>')
-        common = 'numLanes="1" speed="13"'
-        edges.append(f'  <edge id="{app}" from="{n_in}" to="{c}" {common} shape="{_xy(*start)} {_xy(*mid)}"/>')
-        edges.append(f'  <edge id="{ext}" from="{c}" to="{n_out}" {common} shape="{_xy(*mid)} {_xy(*end)}"/>')
-        conns.append(f'  <connection from="{app}" to="{ext}"/>')
-    return nodes, edges, conns
-
-
-def _copy_centre(j: int, n_junctions: int) -> tuple[float, float]:
-    """Copies on a square grid, far enough apart that their legs never touch."""
-    side = int(np.ceil(np.sqrt(n_junctions)))
-    return (j % side) * COPY_SPACING, (j // side) * COPY_SPACING
-
-
-def _netconvert_binary() -> str:
-    """netconvert from the eclipse-sumo wheel (SUMO_HOME/bin), else whatever is on PATH."""
-    try:
-        import sumo
-
-        candidate = Path(sumo.SUMO_HOME) / "bin" / "netconvert"
-        if candidate.exists():
-            return str(candidate)
-    except ImportError:
-        pass
-    found = shutil.which("netconvert")
-    if not found:
-        raise RuntimeError("netconvert not found: pip install eclipse-sumo")
-    return found
-
-
 def build_network(workdir: Path, n_junctions: int = 1) -> Path:
-    """Write plain XML nodes/edges/connections and run netconvert; returns the .net.xml path."""
-    nodes, edges, conns = [], [], []
-    for j in range(n_junctions):
-        n, e, c = _junction_xml(j, *_copy_centre(j, n_junctions))
-        nodes += n
-        edges += e
-        conns += c
-    files = {
-        "ducf.nod.xml": ("nodes", nodes),
-        "ducf.edg.xml": ("edges", edges),
-        "ducf.con.xml": ("connections", conns),
-    }
-    for name, (tag, lines) in files.items():
-        (workdir / name).write_text(f"<{tag}>\n" + "\n".join(lines) + f"\n</{tag}>\n")
-    net = workdir / "ducf.net.xml"
-    cmd = [
-        _netconvert_binary(),
-        "--node-files", str(workdir / "ducf.nod.xml"),
-        "--edge-files", str(workdir / "ducf.edg.xml"),
-        "--connection-files", str(workdir / "ducf.con.xml"),
-        "--no-turnarounds", "true",
-        "--offset.disable-normalization", "true",
-        "--output-file", str(net),
-    ]  # fmt: skip
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
-    return net
+    """The benchmark's network (vehicle_interactor.sumo_network builds it); returns the .net.xml path."""
+    spec = NetworkSpec(approach_length=APPROACH_LENGTH, exit_length=EXIT_LENGTH, lane_offset=LANE_OFFSET,
+                       junction_type=JUNCTION_TYPE, n_junctions=n_junctions)
+    return _build_network(workdir, spec)
 
 
 def build_routes(workdir: Path, density: float, duration_s: float, seed: int, n_junctions: int = 1) -> tuple[Path, int]:
@@ -240,14 +153,9 @@ def _sumo_args(net: Path, routes: Path, seed: int) -> list[str]:
 
 def _sumo_binary() -> str:
     try:
-        import sumo
-
-        candidate = Path(sumo.SUMO_HOME) / "bin" / "sumo"
-        if candidate.exists():
-            return str(candidate)
-    except ImportError:
-        pass
-    return shutil.which("sumo") or "sumo"
+        return sumo_tool("sumo")
+    except RuntimeError:
+        return "sumo"
 
 
 def _step_loop(sim, steps: int) -> tuple[int, float]:

@@ -164,6 +164,7 @@ def eval_(
     modes: Annotated[str, typer.Option(help="driving modes, comma-separated: rule, model, model+rule")] = "rule,model+rule,model",
     seeds: Annotated[int, typer.Option(help="held-out seeds per density (101, 102, …; no training run uses them)")] = 3,
     seconds: Annotated[float, typer.Option(help="simulated seconds per seed")] = 120.0,
+    backend: Annotated[str, typer.Option(help="ducf (DUCF's world) | sumo (vehicles move in SUMO: pip install 'ducf[sumo]')")] = "ducf",
     as_json: Annotated[bool, typer.Option("--json", help="print JSON rows")] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
@@ -195,8 +196,11 @@ def eval_(
         fail(f"--modes must be among {', '.join(EVAL_MODES)}, got {modes!r}")
     if seeds < 1 or not seconds > 0:
         fail("--seeds must be ≥ 1 and --seconds > 0")
+    from vehicle_interactor.sumo_backend import check_backend
+
+    check_backend(backend)
     try:
-        rows = evaluate(cfg, weights, wanted, seconds, seeds, chosen)
+        rows = evaluate(cfg, weights, wanted, seconds, seeds, chosen, backend=backend)
     except ValueError as exc:  # weights of another shape than the configured policy
         fail(f"--model {model}: {exc}")
     if as_json:

@@ -34,6 +34,9 @@ def sim(
     rule: Annotated[Optional[str], typer.Option(help="paper | default (overrides the config)")] = None,
     model: Annotated[Optional[Path], typer.Option(help="model file for mode model / model+rule")] = None,
     trajectory: Annotated[Optional[Path], typer.Option(help="write a trajectory CSV here")] = None,
+    backend: Annotated[str, typer.Option(help="ducf (DUCF's world) | sumo (the vehicles move in SUMO)")] = "ducf",
+    junction: Annotated[Optional[str], typer.Option(
+        help="--backend sumo only: SUMO's own junction (priority | traffic_light | allway_stop), Krauss, no DUCF control")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     config: Annotated[Optional[Path], typer.Option(help="TOML config file")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override, e.g. rule.slot_separation=0.5")] = None,
@@ -53,8 +56,15 @@ def sim(
         fail(f"--duration must be > 0 s, got {duration}")
     if mode not in MODES:
         fail(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    from vehicle_interactor.sumo_backend import BASELINE_JUNCTIONS, SUMO_MODES, check_backend
+
+    check_backend(backend)
+    if junction is not None and (backend != "sumo" or junction not in BASELINE_JUNCTIONS):
+        fail(f"--junction needs --backend sumo and one of {', '.join(BASELINE_JUNCTIONS)}, got {junction!r}")
+    if backend == "sumo" and mode not in SUMO_MODES:
+        fail(f"--backend sumo drives --mode {' | '.join(SUMO_MODES)}, got {mode!r}")
     policy = None
-    if mode != "rule":
+    if mode != "rule" and junction is None:
         if model is None:
             fail(f"--mode {mode} needs --model FILE")
         policy = load_model(model, cfg.learning.hidden)
@@ -63,11 +73,15 @@ def sim(
             trajectory.open("w").close()
         except OSError as exc:
             fail(f"cannot write trajectory {trajectory}: {exc.strerror}")
-    world = World(cfg, [density], seed=seed, record_trajectory=trajectory is not None)
-    metrics = world.run(duration, mode=mode, model=policy)[0]
+    if backend == "sumo":
+        metrics, world = sumo_run(cfg, density, seed, duration, mode, policy, junction, trajectory is not None)
+    else:
+        world = World(cfg, [density], seed=seed, record_trajectory=trajectory is not None)
+        metrics = world.run(duration, mode=mode, model=policy)[0]
     if trajectory is not None:
         write_trajectory(trajectory, world.trajectory, world.vehicle_records())
-    report = {"density": density, "mode": mode, "rule": cfg.rule.variant, "seed": seed, "duration": duration, **metrics}
+    report = {"density": density, "mode": junction or mode, "rule": cfg.rule.variant, "seed": seed, "duration": duration,
+              "backend": backend, **metrics}
     if as_json:
         typer.echo(json.dumps(report))
         return
@@ -80,3 +94,20 @@ def sim(
     for key, value in report.items():
         table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
     Console(file=sys.stdout).print(table)
+
+
+def sumo_run(cfg, density: float, seed: int, duration: float, mode: str, policy, junction: str | None, record: bool):
+    """One intersection in SUMO (DUCF's control in `mode`, or SUMO's own `junction`): its metrics and the
+    closed world (for its trajectory)."""
+    from vehicle_interactor.sumo_backend import JunctionWorld, SumoWorld, free_flow_time, with_delays
+
+    if junction is None:
+        world = SumoWorld(cfg, [density], seed=seed, record_trajectory=True)
+    else:
+        world = JunctionWorld(cfg, [density], junction, seed=seed, record_trajectory=True)
+    with world:
+        world.run(duration, mode=mode, model=policy)
+        rows, _ = with_delays(world.sumo_metrics(), world.vehicle_records(), free_flow_time(cfg.world))
+    if not record:
+        world.trajectory = None
+    return rows[0], world
