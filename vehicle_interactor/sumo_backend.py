@@ -91,12 +91,14 @@ def network_spec(world: WorldParams, junction_type: str, n_junctions: int) -> Ne
                        junction_type=junction_type, n_junctions=n_junctions)
 
 
-def sumo_args(net: Path, routes: Path, seed: int, dt: float) -> list[str]:
+def sumo_args(net: Path, routes: Path, seed: int, dt: float, insertion_checks: bool = True) -> list[str]:
     """SUMO's options: DUCF's step, ballistic positions (Eq. 1's position update), collisions checked on the
     junction too, counted on physical overlap only (min-gap factor 0) and left in place (action warn), as in
-    DUCF's world, where a collided vehicle keeps driving."""
+    DUCF's world, where a collided vehicle keeps driving. Without `insertion_checks` SUMO inserts a vehicle
+    where it is told even where its own car following would find the gap too short: under DUCF's control the
+    world's entry rule has already admitted it."""
     return [
-        "-n", str(net), "-r", str(routes),
+        "-n", str(net), "-r", str(routes), *([] if insertion_checks else ["--insertion-checks", "none"]),
         "--step-length", f"{dt:g}", "--step-method.ballistic", "true", "--seed", str(seed),
         "--collision.check-junctions", "true", "--collision.action", "warn", "--collision.mingap-factor", "0",
         "--time-to-teleport", "-1", "--no-step-log", "true", "--no-warnings", "true",
@@ -140,7 +142,7 @@ def delays(records: Sequence[tuple], free_time: float) -> np.ndarray:
 class SumoSim:
     """A running SUMO (libsumo, in-process) on DUCF's network with ``n_junctions`` copies of the junction."""
 
-    def __init__(self, world: WorldParams, n_junctions: int, junction_type: str, seed: int):
+    def __init__(self, world: WorldParams, n_junctions: int, junction_type: str, seed: int, insertion_checks: bool = True):
         import libsumo
 
         self.sim, self.world, self.n = libsumo, world, n_junctions
@@ -155,7 +157,7 @@ class SumoSim:
                 libsumo.close()  # libsumo holds one simulation per process: end one left open by a failed run
             except Exception:  # noqa: BLE001 - libsumo raises its own error type when none is running
                 pass
-            libsumo.start(["sumo", *sumo_args(net, routes, seed, world.dt)])
+            libsumo.start(["sumo", *sumo_args(net, routes, seed, world.dt, insertion_checks)])
         except BaseException:
             shutil.rmtree(self._dir, ignore_errors=True)
             raise
@@ -179,7 +181,7 @@ class SumoSim:
         """Insert a vehicle at DUCF `position` on (copy j, lane); it appears there after the next step."""
         pos = float(lane_position(position, self.spec.approach_length, self.world.vehicle_length))
         self.sim.vehicle.add(sid, route_id(j, lane), typeID="ducf", depart="now", departLane="0",
-                             departPos=f"{pos:.6f}", departSpeed=f"{speed:.6f}")
+                             departPos=repr(pos), departSpeed=repr(float(speed)))  # every digit: SUMO parses doubles
         if controlled:
             self.sim.vehicle.setSpeedMode(sid, SPEED_MODE_DUCF)
 
@@ -202,6 +204,9 @@ class SumoSim:
         """DUCF positions and speeds of `sids` (on copies `j`, DUCF lanes `lane`) as SUMO has them now."""
         v = self.sim.vehicle
         xy = np.array([v.getPosition(s) for s in sids], dtype=float).reshape(-1, 2)
+        if (xy < -1e8).any():  # libsumo's INVALID_DOUBLE_VALUE: not in the network (never read it as a position)
+            missing = [s for s, p in zip(sids, xy[:, 0]) if p < -1e8]
+            raise RuntimeError(f"vehicles {missing} are not in SUMO's network")
         speed = np.array([v.getSpeed(s) for s in sids], dtype=float)
         c = self.centres[j]
         return positions_from_front(lane, xy[:, 0], xy[:, 1], c[:, 0], c[:, 1], self.world.vehicle_length), speed
@@ -296,7 +301,7 @@ class SumoWorld(_SumoBookkeeping, World):
                  capacity: int = 16, record_trajectory: bool = False, sumo_seed: int = 0):
         World.__init__(self, config, densities, seed=seed, capacity=capacity, record_trajectory=record_trajectory,
                        engine="numpy")
-        self.sim = SumoSim(self.world, self.batch, CONTROLLED_JUNCTION, sumo_seed)
+        self.sim = SumoSim(self.world, self.batch, CONTROLLED_JUNCTION, sumo_seed, insertion_checks=False)
         self.in_sumo: set[str] = set()
         self._step_hits: set[str] = set()
         self.ducf_check_ids: set[str] = set()

@@ -122,6 +122,7 @@ def test_model_modes_run_in_sumo_and_eval_reports_sumo_rows():
     weights = initial_arrays(3)
     rows, delays = run_sumo(CFG, [900.0], [101], 15.0, mode="model+rule", model=_policy(weights))
     assert rows[0]["vehicles"] > 0 and rows[0]["mean_delay"] >= 0
+    assert rows[0]["max_position_error"] < 1e-9  # SUMO put every vehicle where Eq. 1 did, entries included
     assert delays[0].size == rows[0]["completed"]
     with pytest.raises(ValueError, match="mode must be one of"):
         run_sumo(CFG, [900.0], [101], 1.0, mode="dagger")
@@ -162,3 +163,19 @@ def _policy(weights):
     from common.policy import NumpyPolicy
 
     return NumpyPolicy(weights)
+
+
+def test_the_comparison_writes_every_seed_and_a_table(tmp_path):
+    from experiments.sumo_compare import cells, main
+
+    model = write_model_file(tmp_path / "m.ducf", GlobalModel(run_id="0123456789abcdef", round=1, version=2,
+                                                              weights=weights_to_wire(initial_arrays(1)), strategy="density"))
+    out = tmp_path / "cmp.json"
+    main(["--model", str(model), "--densities", "900", "--seeds", "2", "--seconds", "8", "--out", str(out)])
+    data = json.loads(out.read_text())
+    assert [(r["simulator"], r["controller"]) for r in data["results"]] == cells()
+    for r in data["results"]:
+        assert [s["seed"] for s in r["seeds"]] == [101, 102] and r["summary"]["vehicles"] > 0
+        assert r["summary"]["mean_velocity"]["n"] == 2
+    by = {(r["simulator"], r["controller"]): r for r in data["results"]}
+    assert by["ducf", "rule"]["seeds"][0]["vehicles"] == by["sumo", "rule"]["seeds"][0]["vehicles"]  # the same demand
