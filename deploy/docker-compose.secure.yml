@@ -21,8 +21,8 @@
 # One router: the secured profile is not (yet) edge/cloud. Every DUCF service, the sites' included,
 # connects to the cloud router `zenohd` over TLS, and the plain site routers zenohd-A … zenohd-D of
 # docker-compose.yml are put in a profile nobody enables, so they do not start (nothing depends on
-# them), and the site services depend on the cloud router instead (`!override` replaces the plain
-# file's depends_on). Securing site routers would need a certificate and an ACL per site router and mTLS between
+# them), and the site services depend on the cloud router instead and join the cloud network in place
+# of their site's (`!override` replaces the plain file's depends_on and networks). Securing site routers would need a certificate and an ACL per site router and mTLS between
 # routers; see deploy/README.md.
 
 services:
@@ -32,6 +32,7 @@ services:
   zenohd-D: {profiles: ["plain-edge-routers"]}
 
   zenohd:
+    networks: !override [cloud]
     command: ["-c", "/etc/zenoh/zenohd-secure.json5", "--adminspace-permissions", "none"]
     volumes:
       - ./zenohd-secure.json5:/etc/zenoh/zenohd-secure.json5:ro
@@ -51,6 +52,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/aggregator.pem", "--set", "zenoh.tls_key=/certs/aggregator.key"]
 
   trainer-A:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -65,6 +67,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-A.pem", "--set", "zenoh.tls_key=/certs/trainer-A.key"]
 
   vehicle-A:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -79,6 +82,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-A.pem", "--set", "zenoh.tls_key=/certs/vehicle-A.key"]
 
   trainer-B:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -93,6 +97,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-B.pem", "--set", "zenoh.tls_key=/certs/trainer-B.key"]
 
   vehicle-B:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -107,6 +112,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-B.pem", "--set", "zenoh.tls_key=/certs/vehicle-B.key"]
 
   trainer-C:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -121,6 +127,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-C.pem", "--set", "zenoh.tls_key=/certs/trainer-C.key"]
 
   vehicle-C:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -135,6 +142,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/vehicle-C.pem", "--set", "zenoh.tls_key=/certs/vehicle-C.key"]
 
   trainer-D:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override
@@ -149,6 +157,7 @@ services:
               "--set", "zenoh.tls_root_ca=/certs/ca.pem", "--set", "zenoh.tls_cert=/certs/trainer-D.pem", "--set", "zenoh.tls_key=/certs/trainer-D.key"]
 
   vehicle-D:
+    networks: !override [cloud]
     environment:
       DUCF_CONNECT: tls/zenohd:7447
     depends_on: !override

@@ -97,6 +97,7 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5", "--adminspace-permissions", "none"]
     ports:
       - "127.0.0.1:7447:7447"      # for `ducf status` and tools on the host only
+    networks: [cloud, uplink-A, uplink-B, uplink-C, uplink-D]
 
   aggregator:
     <<: *lean
@@ -117,11 +118,13 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
       - ${DUCF_KEYS:-./keys}/aggregator.key:/keys/aggregator.key:ro
     healthcheck: *healthcheck
+    networks: [cloud]
 
   # ---- intersection A: 300 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-A:
     <<: *router
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+    networks: [site-A, uplink-A]
 
   trainer-A:
     <<: *trainer
@@ -141,6 +144,7 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
       - ${DUCF_KEYS:-./keys}/trainer-A.key:/keys/trainer-A.key:ro
     healthcheck: *healthcheck
+    networks: [site-A]
 
   vehicle-A:
     <<: *lean
@@ -156,11 +160,13 @@ services:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
+    networks: [site-A]
 
   # ---- intersection B: 900 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-B:
     <<: *router
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+    networks: [site-B, uplink-B]
 
   trainer-B:
     <<: *trainer
@@ -179,6 +185,7 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
       - ${DUCF_KEYS:-./keys}/trainer-B.key:/keys/trainer-B.key:ro
     healthcheck: *healthcheck
+    networks: [site-B]
 
   vehicle-B:
     <<: *lean
@@ -194,11 +201,13 @@ services:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
+    networks: [site-B]
 
   # ---- intersection C: 1500 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-C:
     <<: *router
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+    networks: [site-C, uplink-C]
 
   trainer-C:
     <<: *trainer
@@ -217,6 +226,7 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
       - ${DUCF_KEYS:-./keys}/trainer-C.key:/keys/trainer-C.key:ro
     healthcheck: *healthcheck
+    networks: [site-C]
 
   vehicle-C:
     <<: *lean
@@ -232,11 +242,13 @@ services:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
+    networks: [site-C]
 
   # ---- intersection D: 2100 veh/lane/hour: its router, edge trainer and vehicle interactor
   zenohd-D:
     <<: *router
     command: ["-c", "/etc/zenoh/zenohd.json5", "--connect", "tcp/zenohd:7447", "--adminspace-permissions", "none"]
+    networks: [site-D, uplink-D]
 
   trainer-D:
     <<: *trainer
@@ -255,6 +267,7 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
       - ${DUCF_KEYS:-./keys}/trainer-D.key:/keys/trainer-D.key:ro
     healthcheck: *healthcheck
+    networks: [site-D]
 
   vehicle-D:
     <<: *lean
@@ -270,6 +283,7 @@ services:
       - ${DUCF_TOML:-./ducf.toml}:/config/ducf.toml:ro
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
+    networks: [site-D]
 
 volumes:
   checkpoints:
@@ -277,3 +291,20 @@ volumes:
   experience-B:
   experience-C:
   experience-D:
+
+# One network per site and one per uplink. A site's vehicle interactor and trainer are on their site
+# network only, with the site router, so experience cannot reach the cloud even by mistake: no
+# container of the cloud is on it. The site router is also on its uplink network, which the cloud
+# router is on too: the one way out of a site. The aggregator is on the cloud network only. Every
+# network but the cloud's is internal (no route out of the host); the cloud network carries the
+# cloud router's port published on 127.0.0.1. docker-compose.wan.yml puts Toxiproxy on the uplinks.
+networks:
+  cloud: {}
+  site-A: {internal: true}
+  uplink-A: {internal: true}
+  site-B: {internal: true}
+  uplink-B: {internal: true}
+  site-C: {internal: true}
+  uplink-C: {internal: true}
+  site-D: {internal: true}
+  uplink-D: {internal: true}

@@ -9,6 +9,15 @@ ends after ``federation.local_steps`` steps with a LocalUpdate to the aggregator
 steps stand for (``trained_sim_time``) rides on every Threshold, and the vehicles hold back when they
 run too far ahead of it.
 
+Cut off from the cloud (the aggregator's liveliness token gone after we took part in its run: a WAN
+partition, a cloud router down), an idle trainer lets its site drive on: its trained time follows the
+vehicles' clock at most at wall-clock pace, with no steps taken (``cut_off_sim_s``), so the vehicles
+keep driving on the last model and their experience keeps being stored. When the aggregator is back,
+the trainer asks for its open round and joins it, or, when that is the round it last finished (its
+update may have been lost on the cut link), sends that update again; the aggregator counts one update
+per trainer and round, so a copy that did arrive is refused as a duplicate (docs/DESIGN-CHOICES.md,
+"WAN faults").
+
 Trust boundary: every input is decoded by the codec, checked by :mod:`common.validation` and by the
 stateful rules here (a vehicle clock that runs backwards without a new run id, or past what this
 trainer has trained plus the allowed lead; rounds of another aggregator run or too far from the last
@@ -101,6 +110,12 @@ class EdgeTrainer:
         self._inbox_lock = threading.Lock()
         self._run_lookup_due = True  # ask the aggregator which run it is in: at start and when it (re)appears
         self._last_lookup = -RUN_LOOKUP_EVERY_S
+        self.cloud_reachable = False  # the aggregator's liveliness token is seen
+        self._last_update: bytes | None = None  # the last LocalUpdate sent, for its round only
+        self._resend_due = False  # the cloud came back: resend it if the aggregator's open round is still that one
+        self.updates_resent = 0
+        self.cut_off_sim_s = 0.0  # simulated seconds driven while cut off, with no steps taken
+        self._last_pass = time.monotonic()
 
     def start_from_file(self, path: str) -> None:
         self.trainer.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
@@ -182,7 +197,7 @@ class EdgeTrainer:
                            lambda m, a: self.signer.problem(m) or round_start_problem(self.bounds, m, a, STRATEGY_NAMES))
         if got is None:
             return
-        msg, problem = got[0], None
+        msg, problem, resend = got[0], None, None
         if problem is None and not looked_up and msg.run_id != self.run_id:
             self._run_lookup_due = True
             if self.run_id is None:
@@ -197,6 +212,7 @@ class EdgeTrainer:
                     event(log, "run_joined", run_id=msg.run_id, previous_run=self.run_id, round=msg.round)
                     self.run_id, self.last_round = msg.run_id, -1
                     self.round = None
+                    self._last_update = None
                     self.persist()
                 # an idle trainer also redoes its last round when the aggregator re-runs (re-pushes) a round it
                 # lost; a looked-up copy of a round we already finished is only the aggregator still waiting
@@ -205,9 +221,17 @@ class EdgeTrainer:
                          else msg.round > self.last_round or (redo_ok and msg.round == self.last_round))
                 if fresh:
                     self.pending_round = msg
+                elif looked_up and self.round is None and msg.round == self.last_round and self._resend_due:
+                    resend = self._last_update  # sent while cut off, perhaps: the aggregator still waits for it
                 self.in_run = True
+                if looked_up:
+                    self._resend_due = False
         if problem is not None:
             self.rejects.refuse("round_start", problem, f"round={msg.round}")
+        if resend is not None:
+            self.session.put(keys.cloud_update(self.x), resend, congestion_control=zenoh.CongestionControl.BLOCK)
+            self.updates_resent += 1
+            event(log, "update_resent", round=msg.round)
 
     def on_global(self, payload: bytes) -> None:
         """A round's global model: adopted, once we are idle, if it is of our run and newer than ours (the
@@ -248,8 +272,15 @@ class EdgeTrainer:
         self.persist()
 
     def on_aggregator_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
+        reachable = sample.kind == zenoh.SampleKind.PUT
+        if reachable:
             self._run_lookup_due = True
+        if reachable and not self.cloud_reachable:
+            self._resend_due = True
+        if reachable != self.cloud_reachable:
+            event(log, "cloud_reachable" if reachable else "cloud_lost", logging.INFO if reachable else logging.WARNING,
+                  last_round=self.last_round, in_round=self.round is not None)
+        self.cloud_reachable = reachable
 
     def on_model_query(self, query: zenoh.Query) -> None:
         query.reply(keys.edge_model(self.x), self._model_payload)
@@ -274,7 +305,7 @@ class EdgeTrainer:
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_ET, x))
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
               train_steps=self.trainer.step, last_round=self.last_round)
-        self.look_up_run(timeout_s=1.0)
+        self.look_up_run(timeout_s=2.0)
         payload = get_latest(s, keys.cloud_model(), timeout_s=1.0)  # a restart picks up the newest global model
         if payload is not None:
             self.on_global(payload)
@@ -291,6 +322,7 @@ class EdgeTrainer:
                 if self.train_chunk():
                     idle = 0
                     continue
+                self.let_time_pass()
                 idle += 1
                 if idle % 100 == 0:  # every 0.5 s idle: re-announce Th and our progress (a message can be lost
                     self.publish_threshold()  # while the router is away, and the vehicles wait on it)
@@ -324,7 +356,7 @@ class EdgeTrainer:
                        [v for v, keep in zip(vehicles, ok) if keep], values[:, STATE_DIM + 1])
         self.received += int(ok.sum())
 
-    def look_up_run(self, timeout_s: float = 0.2) -> None:
+    def look_up_run(self, timeout_s: float = 1.0) -> None:
         """Ask the aggregator for its open round (and so its run) when due, at most once a second."""
         now = time.monotonic()
         if not self._run_lookup_due or now - self._last_lookup < RUN_LOOKUP_EVERY_S:
@@ -379,6 +411,23 @@ class EdgeTrainer:
             self.finish_round()
         return True
 
+    def let_time_pass(self) -> None:
+        """Cut off from the cloud and idle: move the trained time towards the vehicles' clock, at most as
+        fast as the wall clock, so the site keeps driving and storing experience without training."""
+        now = time.monotonic()
+        if now - self._last_pass < 0.1:  # ten passes a second: each one persists and announces
+            return
+        elapsed, self._last_pass = min(now - self._last_pass, 1.0), now
+        if self.cloud_reachable or self.run_id is None or self.round is not None or self.pending_round is not None:
+            return
+        step = min(self.clock - self.covered, elapsed)
+        if step <= 0:
+            return
+        self.covered += step
+        self.cut_off_sim_s += step
+        self.persist()
+        self.publish_threshold()
+
     def finish_round(self) -> None:
         r = self.round
         train_loss = float(np.mean(self.round_losses)) if self.round_losses else 0.0
@@ -393,7 +442,7 @@ class EdgeTrainer:
             steps=self.round_steps,
             state_features=self._features,
         ))
-        payload = encode(msg)
+        payload = self._last_update = encode(msg)
         self.session.put(keys.cloud_update(self.x), payload, congestion_control=zenoh.CongestionControl.BLOCK)
         record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
                   "train_steps_total": self.trainer.step, "bytes": len(payload)}
@@ -449,6 +498,9 @@ class EdgeTrainer:
             "vehicle_counts": self.vehicle_counts,
             "run_id": self.run_id,
             "in_run": self.in_run,
+            "cloud_reachable": self.cloud_reachable,
+            "cut_off_sim_s": round(self.cut_off_sim_s, 2),
+            "updates_resent": self.updates_resent,
             "rejected": self.rejects.snapshot(),
             "quarantined": dict(self.store.quarantined),
         }

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -25,7 +24,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from deploy.compose_driver import ROOT, Deployment, docker_available, wait_for
+
 PLAIN = ["-f", "deploy/docker-compose.yml"]
 SECURE = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.secure.yml"]
 ROUNDS = 10  # the plain deployment's: the paper's and the README's; ~7 s each here, so the kills land mid-run
@@ -35,80 +35,6 @@ SITES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
 UP_TIMEOUT_S = 1500  # a first build downloads torch with its CUDA libraries
 
 pytestmark = [pytest.mark.docker, pytest.mark.integration]
-
-
-def docker_available() -> str | None:
-    """None when a Docker engine with the compose plugin answers; else why not."""
-    if shutil.which("docker") is None:
-        return "no docker command"
-    for argv in (["docker", "info"], ["docker", "compose", "version"]):
-        try:
-            r = subprocess.run(argv, capture_output=True, text=True, timeout=30)
-        except subprocess.TimeoutExpired:
-            return f"`{' '.join(argv)}` hung"
-        if r.returncode != 0:
-            return f"`{' '.join(argv)}` failed: {(r.stderr or r.stdout).strip()[-300:]}"
-    return None
-
-
-class Deployment:
-    """`docker compose` with the README's file arguments, a test project name and a test TOML."""
-
-    def __init__(self, files: list[str], env: dict[str, str]):
-        self.files, self.env = files, env
-
-    def compose(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
-        r = subprocess.run(["docker", "compose", *self.files, *args], cwd=ROOT, env=self.env, capture_output=True, text=True,
-                           timeout=timeout)
-        if check and r.returncode != 0:
-            raise AssertionError(f"docker compose {' '.join(args)} exited {r.returncode}:\n{r.stdout[-3000:]}\n{r.stderr[-5000:]}")
-        return r
-
-    def logs(self) -> str:
-        return self.compose("logs", "--no-color", "--tail", "150", timeout=120, check=False).stdout
-
-    def container(self, service: str) -> str:
-        return self.compose("ps", "-q", service).stdout.strip()
-
-    def inspect(self, service: str, fmt: str) -> str:
-        return subprocess.run(["docker", "inspect", "-f", fmt, self.container(service)], capture_output=True, text=True,
-                              timeout=30, check=True).stdout.strip()
-
-    def health_file(self, service: str) -> dict | None:
-        """The daemon's own counters (its health file), or None while it is not running."""
-        r = self.compose("exec", "-T", service, "cat", "/tmp/ducf-health.json", check=False, timeout=60)
-        try:
-            return json.loads(r.stdout) if r.returncode == 0 else None
-        except ValueError:
-            return None
-
-    def states(self) -> dict[str, dict]:
-        out = self.compose("ps", "--all", "--format", "json").stdout
-        rows = [json.loads(line) for line in out.splitlines() if line.strip()] if not out.lstrip().startswith("[") else json.loads(out)
-        return {row["Service"]: row for row in rows}
-
-    def total_added(self, x: str) -> int | None:
-        code = ("import sqlite3; db = sqlite3.connect('file:/data/experience/%s.sqlite?mode=ro', uri=True, timeout=30); "
-                "row = db.execute(\"SELECT seq FROM sqlite_sequence WHERE name = 'experience'\").fetchone(); print(row[0] if row else 0)") % x
-        r = self.compose("exec", "-T", f"trainer-{x}", "python", "-c", code, check=False, timeout=60)
-        return int(r.stdout.strip()) if r.returncode == 0 and r.stdout.strip().isdigit() else None
-
-    def daemon_host_pid(self, service: str) -> int:
-        """The host pid of the `ducf` process in a service's container (the child of its init process)."""
-        init_pid = self.inspect(service, "{{.State.Pid}}")
-        children = subprocess.run(["pgrep", "-P", init_pid], capture_output=True, text=True, timeout=10).stdout.split()
-        assert children, f"{service}: no process under its init (pid {init_pid})"
-        return int(children[0])
-
-
-def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
 def aggregator_rounds(d: Deployment) -> int:
@@ -301,7 +227,7 @@ def test_secured_profile_trains_over_mutual_tls(secure):
 
 
 def test_secured_router_refuses_a_client_without_a_certificate(secure):
-    network = f"{secure.env['COMPOSE_PROJECT_NAME']}_default"
+    network = f"{secure.env['COMPOSE_PROJECT_NAME']}_cloud"
     certs = secure.env["DUCF_CERTS"]
     base = ["docker", "run", "--rm", "--network", network, "-v", f"{certs}/ca.pem:/certs/ca.pem:ro", "ducf-lean:local",
             "ducf", "status", "--timeout", "5", "--expect", "aggregator/cloud"]

@@ -471,3 +471,50 @@ def test_every_service_verifies_signatures_and_holds_only_its_own_key():
             expected[f"/keys/{signer}.key"] = f"${{DUCF_KEYS:-./keys}}/{signer}.key"
         assert key_mounts == expected, name
     assert "deploy/keys/" in (ROOT / ".gitignore").read_text().split()
+
+
+# ------------------------------------------------------------------ sites on their own networks, the WAN
+
+WAN_COMPOSE = DEPLOY / "docker-compose.wan.yml"
+
+
+def networks_of(compose: dict) -> dict[str, set[str]]:
+    return {name: set(service.get("networks") or ()) for name, service in compose["services"].items()}
+
+
+def test_each_site_has_its_own_network_and_only_its_router_has_an_uplink():
+    compose = load_compose()
+    nets = networks_of(compose)
+    for x in DENSITIES:
+        assert nets[f"trainer-{x}"] == nets[f"vehicle-{x}"] == {f"site-{x}"}, x  # nothing of the cloud is reachable
+        assert nets[f"zenohd-{x}"] == {f"site-{x}", f"uplink-{x}"}, x
+    assert nets["aggregator"] == {"cloud"}
+    assert nets[CLOUD_ROUTER] == {"cloud", *(f"uplink-{x}" for x in DENSITIES)}
+    on_site = {n for x in DENSITIES for n in nets[f"trainer-{x}"]}
+    assert not on_site & (nets["aggregator"] | nets[CLOUD_ROUTER]), "a cloud service is on a site network"
+    declared = compose["networks"]
+    assert set(declared) == {"cloud", *(f"{kind}-{x}" for x in DENSITIES for kind in ("site", "uplink"))}
+    assert all(declared[n] == {"internal": True} for n in declared if n != "cloud"), "site and uplink networks have no way out"
+
+
+def test_only_the_cloud_router_publishes_a_port_and_on_loopback():
+    for path in (COMPOSE, WAN_COMPOSE, SECURE_COMPOSE):
+        for name, service in load_compose(path)["services"].items():
+            for port in service.get("ports") or ():
+                assert name == CLOUD_ROUTER and str(port).startswith("127.0.0.1:"), (path.name, name, port)
+
+
+def test_wan_override_puts_toxiproxy_on_every_uplink_and_the_cloud_router_behind_it():
+    wan = load_compose(WAN_COMPOSE)["services"]
+    proxies = {p["name"]: p for p in json.loads((DEPLOY / "toxiproxy.json").read_text())}
+    assert set(wan["wan"]["networks"]) == {"cloud", *(f"uplink-{x}" for x in DENSITIES)}
+    assert wan["wan"]["image"] == "ghcr.io/shopify/toxiproxy:2.11.0"
+    assert wan[CLOUD_ROUTER]["networks"] == ["cloud"], "the cloud router must leave the uplinks: the proxy is the only way"
+    for x in DENSITIES:
+        proxy = proxies[f"uplink-{x}"]
+        assert proxy["upstream"] == "zenohd:7447" and proxy["enabled"], x
+        port = proxy["listen"].rsplit(":", 1)[1]
+        command = wan[f"zenohd-{x}"]["command"]
+        assert option(command, "--connect") == f"tcp/wan:{port}", x
+        assert "wan" in wan[f"zenohd-{x}"]["depends_on"]
+    assert len({p["listen"] for p in proxies.values()}) == len(proxies)
