@@ -134,6 +134,19 @@ class LearningParams(_Section):
                                            "the vehicle's reservation or headway")
 
 
+class RewardParams(_Section):
+    """Per-vehicle reward of the PettingZoo / Gymnasium environments (`vehicle_interactor.env`): the paper's
+    three indicators (Section V-B) as a cost per 0.1 s step, every term ≤ 0 so that leaving the zone early
+    never costs reward (docs/DESIGN-CHOICES.md, "Environments for RL libraries")."""
+
+    w_velocity: float = Field(1.0, ge=0, description="efficiency: weight on v/v_max − 1 after the step")
+    w_jerk: float = Field(0.1, ge=0, description="comfort: weight on (j / jerk_ref)², j = Δa/T")
+    jerk_ref: float = Field(10.0, gt=0, description="jerk scale (m/s³): j² = 100 is the paper's discomfort level")
+    collision_penalty: float = Field(50.0, ge=0, description="safety: subtracted on a vehicle's first collision (it ends the agent)")
+    w_gap: float = Field(0.0, ge=0, description="optional shaping on max(0, 1 − d/gap_safe)², d: nearest vehicle (m); 0: off")
+    gap_safe: float = Field(5.0, gt=0, description="distance below which the shaping term costs (m; collisions are < 2 m)")
+
+
 class VehicleParams(_Section):
     """The vehicle interactor daemon."""
 
@@ -223,6 +236,7 @@ class DUCFConfig(_Section):
     zenoh: ZenohParams = ZenohParams()
     security: SecurityParams = SecurityParams()
     limits: LimitsParams = LimitsParams()
+    reward: RewardParams = RewardParams()
 
     @property
     def episode_seconds(self) -> float:

@@ -2,10 +2,12 @@
 
     python -m experiments.rl --density 1200 --episodes 10 --seed 0 [--out runs/rl.json]
 
-Every vehicle of one intersection at one training density is driven by the actor plus exploration
-noise (Gaussian, or Ornstein-Uhlenbeck per vehicle); each step's per-vehicle rows are joined with the
-next step's on (intersection, vehicle id) into transitions (s, a, r, s', done) for a bounded replay
-buffer, and the actor and a critic Q(s, a) are trained with DDPG (target networks, soft update). The actor *is* the project's
+Every vehicle of one intersection at one training density is an agent of the PettingZoo environment
+`vehicle_interactor.env` (the interface a user's RL library drives) and is driven by the actor plus
+exploration noise (Gaussian, or Ornstein-Uhlenbeck per vehicle); each agent's step is a transition
+(s, a, r, s', done) for a bounded replay buffer, and the actor and a critic Q(s, a) are trained with
+DDPG (target networks, soft update). The reward is the environment's (`config.reward`'s terms) with
+DDPG's weights, `DDPGParams.reward`. The actor *is* the project's
 policy (`edge_trainer.policy_net.PolicyNet`), so its weights drive `common.policy.NumpyPolicy` and
 `deploy.launcher.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
 docs/DESIGN-CHOICES.md, "RL benchmark (DDPG)". Each episode is a fresh `World` with its own seed
@@ -29,13 +31,10 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from common.config import DUCFConfig, WorldParams, load_config
+from common.config import DUCFConfig, RewardParams, load_config
 from common.messages import STATE_DIM
 from common.policy import ACTION_SCALE, FEATURE_SCALE
 from edge_trainer.policy_net import make_policy, policy_arrays
-from vehicle_interactor.fleet import Fleet
-from vehicle_interactor.physics import vehicle_xy
-from vehicle_interactor.world import World
 
 log = logging.getLogger("ducf.experiments.rl")
 DEFAULT_EPISODES = 10  # 6000 gradient steps (the paper's convergence), ≈ 30 s of CPU per density (docs/DESIGN-CHOICES.md)
@@ -61,14 +60,11 @@ class DDPGParams(BaseModel):
     noise_sigma: float = Field(0.5, ge=0, description="std of the noise on the acceleration (m/s²; OU: stationary)")
     noise_theta: float = Field(1.0, gt=0, description="OU mean reversion (1/s): the noise stays correlated ~1/θ s")
     warmup_transitions: int = Field(1_000, ge=1, description="no gradient step before the buffer holds this many")
-    updates_per_step: int = Field(1, ge=0, description="gradient steps per simulation step (0.1 s)")
+    updates_per_step: int = Field(1, ge=0, description="gradient steps per environment step (0.1 s)")
     critic_hidden: int = Field(64, ge=1, description="critic MLP width (two hidden layers)")
-    w_velocity: float = Field(1.0, ge=0, description="efficiency weight on v/v_max − 1")
-    w_jerk: float = Field(0.1, ge=0, description="comfort weight on (j / jerk_ref)²")
-    jerk_ref: float = Field(10.0, gt=0, description="jerk scale (m/s³): j² = 100 is the paper's discomfort level")
-    w_gap: float = Field(2.0, ge=0, description="safety weight on max(0, 1 − d/gap_safe)², d: nearest vehicle (m)")
-    gap_safe: float = Field(5.0, gt=0, description="distance below which proximity costs (m; collisions are < 2 m)")
-    collision_penalty: float = Field(50.0, ge=0, description="subtracted on a vehicle's first collision (terminal)")
+    reward: RewardParams = Field(
+        RewardParams(w_gap=2.0), description="the environment's reward weights; DDPG adds the proximity term "
+        "(w_gap = 2 below gap_safe = 5 m) to the paper's three, so the critic sees a collision coming")
 
 
 @dataclass
@@ -79,23 +75,6 @@ class DDPGResult:
 
 
 # ----------------------------------------------------------------------------- pure parts
-def step_reward(
-    velocity: np.ndarray, accel_new: np.ndarray, accel_old: np.ndarray, min_gap: np.ndarray,
-    new_collision: np.ndarray, params: DDPGParams, world: WorldParams,
-) -> np.ndarray:
-    """r = w_v·(v/v_max − 1) − w_j·(j/j_ref)² − w_g·max(0, 1 − d/d_safe)² − C·[first collision].
-
-    v and a_new are after the step, j = (a_new − a_old)/T, d the centre-to-centre distance to the
-    nearest other vehicle after the step (inf once the vehicle has left). Every term is ≤ 0, so ending
-    an episode (exit, done = 1) never costs future reward: driving fast to the exit is what pays. C
-    exceeds the largest discounted cost of driving on, so a collision is never a way out either."""
-    jerk = (np.asarray(accel_new, dtype=float) - np.asarray(accel_old, dtype=float)) / world.dt
-    efficiency = params.w_velocity * (np.asarray(velocity, dtype=float) / world.v_max - 1.0)
-    comfort = params.w_jerk * (jerk / params.jerk_ref) ** 2
-    proximity = params.w_gap * np.maximum(0.0, 1.0 - np.asarray(min_gap, dtype=float) / params.gap_safe) ** 2
-    return efficiency - comfort - proximity - params.collision_penalty * np.asarray(new_collision, dtype=float)
-
-
 def vehicle_keys(intersection: np.ndarray, vehicle_id: np.ndarray) -> np.ndarray:
     """One int64 per vehicle of a batch of intersections (vehicle ids are unique per intersection)."""
     return np.asarray(intersection, dtype=np.int64) * _KEY_STRIDE + np.asarray(vehicle_id, dtype=np.int64)
@@ -111,45 +90,14 @@ def _match(keys: np.ndarray, among: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return among[idx] == keys, idx
 
 
-def nearest_distance(fleet: Fleet, world: WorldParams) -> np.ndarray:
-    """(B, 4, K): centre-to-centre distance (m) from each active vehicle to the nearest other active
-    vehicle of its intersection, in the plane (`physics.vehicle_xy`); inf for inactive slots or alone."""
-    x, y = vehicle_xy(fleet, world)
-    b = fleet.active.shape[0]
-    x, y, active = x.reshape(b, -1), y.reshape(b, -1), fleet.active.reshape(b, -1)
-    d = np.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :])
-    d = np.where(active[:, :, None] & active[:, None, :], d, np.inf)
-    i = np.arange(d.shape[1])
-    d[:, i, i] = np.inf
-    return np.where(active, d.min(axis=2, initial=np.inf), np.inf).reshape(fleet.active.shape)
-
-
-def fleet_outcome(fleet: Fleet, world: WorldParams, keys: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(velocity, acceleration, collided, nearest distance) after the step just taken, for its vehicles.
-
-    Read-only over the world's public arrays: a vehicle's slot keeps its fields until the next step's
-    entries reuse it, so vehicles that exited in this step are found too (their distance is inf).
-    Slots that never held a stepped vehicle (steps = 0) are skipped: their vehicle_id 0 is a fill."""
-    used = fleet.steps > 0
-    b = np.nonzero(used)[0]
-    found, idx = _match(keys, vehicle_keys(b, fleet.vehicle_id[used]))
-    if not found.all():
-        raise LookupError(f"{int((~found).sum())} vehicles of the last step are not in the fleet")
-    fields = (fleet.velocity, fleet.acceleration, fleet.collided, nearest_distance(fleet, world))
-    return tuple(f[used][idx] for f in fields)
-
-
-def join_transitions(
-    keys: np.ndarray, states: np.ndarray, actions: np.ndarray, terminal: np.ndarray,
-    next_keys: np.ndarray, next_states: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(s, a, s', done) from one step's rows and the next step's, joined on vehicle key.
-
-    A vehicle absent from the next step has exited (done = 1); `terminal` (its first collision) also
-    ends it. Where a vehicle exited, s' is a copy of s (never bootstrapped from)."""
-    present, idx = _match(keys, next_keys)
-    s2 = np.where(present[:, None], next_states[idx], states) if next_keys.size else states.copy()
-    return states, actions, s2, np.asarray(terminal, dtype=bool) | ~present
+def agent_transitions(names: list[str], states: np.ndarray, actions: np.ndarray, obs: dict, rewards: dict,
+                      terminated: dict) -> tuple[np.ndarray, ...]:
+    """(s, a, r, s', done) of the agents that acted, from one PettingZoo step's dicts: done is the env's
+    `terminated` (exit or first collision: no bootstrapping); a truncated agent's s' is its real next state."""
+    s2 = np.stack([obs[n] for n in names]).astype(np.float32)
+    r = np.array([rewards[n] for n in names], dtype=np.float32)
+    done = np.array([terminated[n] for n in names], dtype=np.float32)
+    return states, actions, r, s2, done
 
 
 class ReplayBuffer:
@@ -286,50 +234,29 @@ class DDPG:
 
 # ----------------------------------------------------------------------------- episodes
 def run_episode(learner: DDPG, cfg: DUCFConfig, density: float, world_seed: int, episode: int) -> dict:
-    """One episode of `cfg.episode_seconds` in a fresh world; every step feeds the buffer and trains."""
+    """One episode of `cfg.episode_seconds` of the PettingZoo environment, its world built from
+    `world_seed`; every step's agents feed the buffer and the learner trains."""
+    from vehicle_interactor.env import IntersectionParallelEnv  # the rl extra (pettingzoo, gymnasium)
+
     w, p = cfg.world, learner.params
-    world = World(cfg, [density], seed=world_seed)
-    executed: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, actions) the actor drew this step
+    env = IntersectionParallelEnv(cfg.model_copy(update={"reward": p.reward}), density=density)
     noise = ExplorationNoise(p.noise, p.noise_sigma, p.noise_theta, w.dt, learner.rng)
-
-    def noisy_actor(states: np.ndarray) -> np.ndarray:
-        """The actor plus each vehicle's noise; rows are the world's active slots in np.nonzero order."""
-        f = world.fleet
-        keys = vehicle_keys(np.nonzero(f.active)[0], f.vehicle_id[f.active])
-        if keys.size != states.shape[0]:
-            raise RuntimeError("the world's states are not one row per active vehicle")
-        executed.append((keys, learner.act(states, noise(keys), w.a_min, w.a_max)))
-        return executed[-1][1]
-
-    pending = None  # the last step's rows and outcomes, waiting for the next step's states
-    collided_keys = np.zeros(0, dtype=np.int64)  # vehicles whose transitions have ended by a collision
-    rewards, losses, started = [], [], time.perf_counter()
-    for _ in range(int(round(cfg.episode_seconds / w.dt))):
-        executed.clear()
-        exp = world.step("model", model=noisy_actor, want_experience=True)
-        if exp is None or exp.state.shape[0] == 0:
-            keys, states = np.zeros(0, dtype=np.int64), np.zeros((0, STATE_DIM), dtype=np.float32)
-        else:
-            keys, states = vehicle_keys(exp.intersection, exp.vehicle_id), exp.state
-            if not np.array_equal(executed[-1][0], keys):
-                raise RuntimeError("the actions were drawn for other vehicles than the experience reports")
-        if pending is not None:
-            k, s, a, r, new_collision = pending
-            s, a, s2, done = join_transitions(k, s, a, new_collision, keys, states)
-            learner.buffer.add(s, a, r, s2, done)
-            rewards.append(r)
-        pending = None
-        if keys.size:
-            velocity, accel, collided, distance = fleet_outcome(world.fleet, w, keys)
-            alive = ~np.isin(keys, collided_keys)  # after its first collision a vehicle makes no transitions
-            new_collision = collided & alive
-            collided_keys = np.union1d(collided_keys, keys[new_collision])
-            r = step_reward(velocity, accel, states[:, 2], distance, new_collision, p, w).astype(np.float32)
-            pending = tuple(x[alive] for x in (keys, states, executed[-1][1], r, new_collision))
+    obs, infos = env.reset(seed=world_seed)
+    rewards, losses, collisions, steps, started = [], [], 0, 0, time.perf_counter()
+    while env.agents:
+        names = list(env.agents)
+        states = np.stack([obs[n] for n in names]).astype(np.float32)
+        keys = vehicle_keys(np.zeros(len(names)), np.array([infos[n]["vehicle_id"] for n in names]))
+        actions = learner.act(states, noise(keys), w.a_min, w.a_max)
+        obs, reward, terminated, _, infos = env.step({n: actions[i:i + 1] for i, n in enumerate(names)})
+        transition = agent_transitions(names, states, actions, obs, reward, terminated)
+        learner.buffer.add(*transition)
+        rewards.append(transition[2])
+        collisions += sum(infos[n]["collided"] for n in names)
+        steps += 1
         if len(learner.buffer) >= p.warmup_transitions:
             losses += [learner.update() for _ in range(p.updates_per_step)]
-    # the last step's rows have no next state: dropped (60 s episodes lose one step in 600)
-    m = world.metrics()[0]
+    m = env.world.metrics()[0]
     flat = np.concatenate(rewards) if rewards else np.zeros(0)
     row = {
         "episode": episode,
@@ -340,9 +267,10 @@ def run_episode(learner: DDPG, cfg: DUCFConfig, density: float, world_seed: int,
         "discomfort_per_step": float(m["discomfort_per_step"]),
         "actor_loss": float(np.mean([x[0] for x in losses])) if losses else float("nan"),
         "critic_loss": float(np.mean([x[1] for x in losses])) if losses else float("nan"),
-        "detected_collisions": int(collided_keys.size),  # = collisions: fleet_outcome saw every one
+        "detected_collisions": collisions,  # = collisions: each collided vehicle ends its agent once
         "vehicles": int(m["vehicles"]),
         "transitions": int(flat.size),
+        "steps": steps,  # environment steps (the world's, less those before the first vehicle entered)
         "updates": len(losses),
         "buffer": len(learner.buffer),
         "wall_s": time.perf_counter() - started,

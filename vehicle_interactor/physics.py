@@ -50,3 +50,17 @@ def colliding(fleet: Fleet, world: WorldParams) -> np.ndarray:
     hit |= close.any(axis=3)
     hit[:, FIRST_CROSS] |= close.any(axis=2)  # FIRST_CROSS is a permutation: no lane is written twice
     return hit
+
+
+def nearest_distance(fleet: Fleet, world: WorldParams) -> np.ndarray:
+    """(B, 4, K): centre-to-centre distance (m) from each active vehicle to the nearest other active
+    vehicle of its intersection, in the plane (`vehicle_xy`); inf for inactive slots or alone. A
+    reward's proximity term reads it (`colliding` above is the exact, cheaper test the world uses)."""
+    x, y = vehicle_xy(fleet, world)
+    b = fleet.active.shape[0]
+    x, y, active = x.reshape(b, -1), y.reshape(b, -1), fleet.active.reshape(b, -1)
+    d = np.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :])
+    d = np.where(active[:, :, None] & active[:, None, :], d, np.inf)
+    i = np.arange(d.shape[1])
+    d[:, i, i] = np.inf
+    return np.where(active, d.min(axis=2, initial=np.inf), np.inf).reshape(fleet.active.shape)

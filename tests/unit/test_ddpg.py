@@ -9,12 +9,10 @@ from torch import nn
 
 from common.config import load_config
 from common.policy import NumpyPolicy, expected_shapes, initial_arrays
-from experiments.rl import (
-    DDPGParams, ExplorationNoise, ReplayBuffer, fleet_outcome, join_transitions, nearest_distance, soft_update,
-    step_reward, train_ddpg, vehicle_keys,
-)
+from experiments.rl import DDPGParams, ExplorationNoise, ReplayBuffer, agent_transitions, soft_update, train_ddpg, vehicle_keys
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import FIRST_CROSS
+from vehicle_interactor.physics import nearest_distance
 from vehicle_interactor.world import World
 
 
@@ -77,28 +75,6 @@ def test_ou_noise_follows_each_vehicle_and_keeps_its_std():
     assert abs(np.corrcoef(g[:-1].ravel(), g[1:].ravel())[0, 1]) < 0.03 and g.std() == pytest.approx(0.5, abs=0.02)
 
 
-def test_reward_collision_below_every_collision_free_step_and_speed_pays():
-    cfg, p = load_config(), DDPGParams()
-    w = cfg.world
-    one = lambda x: np.array([x])  # noqa: E731
-    worst_free = step_reward(one(w.v_min), one(w.a_max), one(w.a_min), one(0.0), one(False), p, w)
-    best_collision = step_reward(one(w.v_max), one(0.0), one(0.0), one(np.inf), one(True), p, w)
-    assert best_collision[0] < worst_free[0]
-    assert best_collision[0] == pytest.approx(-p.collision_penalty)  # at v_max, no jerk, alone: only the penalty
-    assert step_reward(one(w.v_max), one(0.0), one(0.0), one(np.inf), one(False), p, w)[0] == 0.0  # the best step
-    v, free = np.array([6.0, 9.0, 13.0]), np.zeros(3, bool)
-    same_comfort = step_reward(v, np.full(3, 0.5), np.full(3, 0.2), np.full(3, 30.0), free, p, w)
-    assert same_comfort[0] < same_comfort[1] < same_comfort[2]
-    smooth, jerky = step_reward(np.full(2, 10.0), np.array([0.1, 2.0]), np.zeros(2), np.full(2, 50.0), free[:2], p, w)
-    assert jerky < smooth
-    near, nearer = step_reward(np.full(2, 10.0), np.zeros(2), np.zeros(2), np.array([4.0, 1.0]), free[:2], p, w)
-    far = step_reward(one(10.0), one(0.0), one(0.0), one(p.gap_safe), one(False), p, w)[0]
-    assert nearer < near < far == pytest.approx(10 / 13 - 1)  # proximity costs only inside gap_safe
-    # the exact formula: w_v (v/v_max − 1) − w_j ((Δa/T)/j_ref)² − w_g (1 − d/d_safe)²
-    assert nearer == pytest.approx(p.w_velocity * (10 / 13 - 1) - p.w_gap * (1 - 1.0 / p.gap_safe) ** 2)
-    assert jerky == pytest.approx(p.w_velocity * (10 / 13 - 1) - p.w_jerk * (2.0 / 0.1 / p.jerk_ref) ** 2)
-
-
 def test_nearest_distance_in_the_plane():
     f = Fleet.empty(2, 3)
     k = int(FIRST_CROSS[0])  # lane 0 meets lane k where lane 0 is at +offset and lane k at −offset
@@ -136,67 +112,20 @@ def test_nearest_distance_agrees_with_the_world_collisions():
     assert new > 20 and close >= 0.9 * new
 
 
-def test_join_makes_one_transition_per_vehicle_and_done_on_exit_or_collision():
-    keys = vehicle_keys(np.array([0, 0, 1]), np.array([7, 8, 7]))  # vehicle 7 at two intersections
-    states = np.arange(3 * 24, dtype=np.float32).reshape(3, 24)
-    actions = np.array([0.1, 0.2, 0.3], np.float32)
-    next_keys = vehicle_keys(np.array([1, 0, 2]), np.array([7, 7, 9]))  # (0, 8) left; (2, 9) is new
-    next_states = 100 + np.arange(3 * 24, dtype=np.float32).reshape(3, 24)
-    s, a, s2, done = join_transitions(keys, states, actions, np.zeros(3, bool), next_keys, next_states)
-    assert len(a) == 3 and np.array_equal(s, states) and np.array_equal(a, actions)
-    assert done.tolist() == [False, True, False]
-    assert np.array_equal(s2[0], next_states[1]) and np.array_equal(s2[2], next_states[0])  # joined on both keys
-    assert np.array_equal(s2[1], states[1])  # exited: s' is unused, a copy of s
-    collided = join_transitions(keys, states, actions, np.array([True, False, False]), next_keys, next_states)
-    assert collided[3].tolist() == [True, True, False]
-    nobody = join_transitions(keys, states, actions, np.zeros(3, bool), np.zeros(0, np.int64), np.zeros((0, 24)))
-    assert nobody[3].all() and np.array_equal(nobody[2], states)
-
-
-def test_fleet_outcome_finds_vehicles_by_key_and_skips_fill_slots():
-    f = Fleet.empty(2, 3)
-    # intersection 1, lane 2: slot 0 active vehicle 0, slot 1 a vehicle (5) that exited this step,
-    # slot 2 never used (vehicle_id 0 fill, steps 0) — it must not shadow vehicle 0.
-    f.steps[1, 2, :2] = (4, 9)
-    f.vehicle_id[1, 2, :2] = (0, 5)
-    f.velocity[1, 2] = (11.0, 12.0, 99.0)
-    f.acceleration[1, 2] = (0.5, -1.0, 99.0)
-    f.collided[1, 2] = (False, True, True)
-    f.active[1, 2, 0] = True
-    f.steps[0, 0, 1], f.vehicle_id[0, 0, 1], f.velocity[0, 0, 1] = 3, 5, 7.0  # vehicle 5 of intersection 0
-    v, a, c, d = fleet_outcome(f, load_config().world, vehicle_keys(np.array([1, 1, 0]), np.array([5, 0, 5])))
-    assert v.tolist() == [12.0, 11.0, 7.0] and a.tolist() == [-1.0, 0.5, 0.0] and c.tolist() == [True, False, False]
-    assert np.isinf(d).all()  # vehicle 0 is alone; the other two are no longer active
-    with pytest.raises(LookupError):
-        fleet_outcome(f, load_config().world, vehicle_keys(np.array([0]), np.array([0])))
-
-
-@pytest.mark.parametrize("engine", ["compiled", "numpy"])
-def test_fleet_outcome_in_a_world_agrees_with_the_next_state(engine):
-    """The velocity and acceleration read after a step are what the next step's state shows for ego."""
-    cfg = load_config()
-    world = World(cfg, [2100.0, 2100.0], seed=5, engine=engine)
-    rng = np.random.default_rng(0)
-    checked = 0
-    prev = None
-    for _ in range(80):
-        exp = world.step("model", model=lambda s: rng.uniform(-3, 3, len(s)), want_experience=True)
-        if exp is None:  # nobody has entered yet
-            continue
-        keys = vehicle_keys(exp.intersection, exp.vehicle_id)
-        if prev is not None:
-            stayed = np.isin(prev[0], keys)
-            at = {k: i for i, k in enumerate(keys.tolist())}
-            idx = np.array([at[k] for k in prev[0][stayed].tolist()], dtype=int)
-            assert np.allclose(prev[1][stayed], exp.state[idx, 1], atol=1e-5)
-            assert np.allclose(prev[2][stayed], exp.state[idx, 2], atol=1e-5)
-            checked += int(stayed.sum())
-        v, a, _, _ = fleet_outcome(world.fleet, cfg.world, keys)
-        prev = (keys, v, a)
-    assert checked > 100
+def test_agent_transitions_take_the_next_observation_and_done_from_the_step():
+    states = np.arange(2 * 24, dtype=np.float32).reshape(2, 24)
+    actions = np.array([0.5, -1.0], np.float32)
+    obs = {"vehicle_3": np.full(24, 7.0, np.float32), "vehicle_9": states[1], "vehicle_12": np.zeros(24, np.float32)}
+    s, a, r, s2, done = agent_transitions(["vehicle_3", "vehicle_9"], states, actions, obs,
+                                          {"vehicle_3": -0.25, "vehicle_9": -50.0, "vehicle_12": 0.0},
+                                          {"vehicle_3": False, "vehicle_9": True, "vehicle_12": False})
+    assert s is states and a is actions and r.tolist() == [-0.25, -50.0] and done.tolist() == [0.0, 1.0]
+    assert np.array_equal(s2[0], obs["vehicle_3"]) and np.array_equal(s2[1], states[1]) and s2.shape == (2, 24)  # newcomer left out
+    assert s2.dtype == r.dtype == done.dtype == np.float32
 
 
 def test_tiny_training_run_learns_weights_of_the_policy_shape():
+    pytest.importorskip("pettingzoo", reason="DDPG drives the PettingZoo environment: pip install -e '.[rl]'")
     cfg = load_config(overrides={"vehicle.episode_seconds": 4.0})
     params = DDPGParams(warmup_transitions=30, batch_size=16, updates_per_step=2)
     seen = []
@@ -212,8 +141,12 @@ def test_tiny_training_run_learns_weights_of_the_policy_shape():
             assert key in row
         assert row["detected_collisions"] == row["collisions"]
         assert row["transitions"] > 0 and np.isfinite(row["return"]) and row["return"] <= 0
-    assert result.curve[1]["updates"] == 80 and np.isfinite(result.curve[1]["critic_loss"])
+    # the second episode's buffer is past warm-up from its start: 2 updates per environment step, of which there are
+    # 40 world steps less those before the first vehicle enters (it arrives no earlier than the 1 s headway floor)
+    second = result.curve[1]
+    assert 0 < second["steps"] <= 30 and second["updates"] == 2 * second["steps"] and np.isfinite(second["critic_loss"])
     assert result.config["gamma"] == 0.8 and result.config["tau"] == 0.99 and result.config["batch_size"] == 16
+    assert result.config["reward"]["w_gap"] == 2.0 and result.config["reward"]["collision_penalty"] == 50.0
     actions = NumpyPolicy(result.weights, hidden=cfg.learning.hidden)(np.zeros((2, 24), np.float32))
     assert actions.shape == (2,) and np.all(np.abs(actions) <= 3)
     with pytest.raises(ValueError):
