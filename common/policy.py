@@ -64,23 +64,40 @@ def _layer_norm(h: np.ndarray, gain: np.ndarray, bias: np.ndarray) -> np.ndarray
     return centred / np.sqrt(var + np.float32(LAYER_NORM_EPS)) * gain + bias
 
 
+def inference_constants(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The float32 constants of the forward pass: the layers as x @ W + b, with the input scaling folded
+    into the first layer ((x / s) W1ᵀ = x (W1 / s)ᵀ, one multiply less per feature). NumpyPolicy and the
+    ONNX export (deploy/export.py) both compute with exactly these numbers."""
+    return {
+        "w1": np.ascontiguousarray((np.asarray(arrays["fc1.weight"], dtype=np.float32) / FEATURE_SCALE).T),
+        "b1": np.asarray(arrays["fc1.bias"], dtype=np.float32),
+        "g1": np.asarray(arrays["norm1.weight"], dtype=np.float32), "be1": np.asarray(arrays["norm1.bias"], dtype=np.float32),
+        "w2": np.ascontiguousarray(np.asarray(arrays["fc2.weight"], dtype=np.float32).T),
+        "b2": np.asarray(arrays["fc2.bias"], dtype=np.float32),
+        "g2": np.asarray(arrays["norm2.weight"], dtype=np.float32), "be2": np.asarray(arrays["norm2.bias"], dtype=np.float32),
+        "w3": np.ascontiguousarray(np.asarray(arrays["out.weight"], dtype=np.float32)[0]),
+        "b3": np.float32(arrays["out.bias"][0]),
+    }
+
+
+def checked_arrays(weights: WireWeights | Mapping[str, np.ndarray], hidden: int) -> dict[str, np.ndarray]:
+    """float32 arrays of a weight set, its names and shapes checked against the policy's (CodecError if not)."""
+    shapes = expected_shapes(hidden)
+    if isinstance(weights, WireWeights):
+        return wire_to_arrays(weights, shapes)
+    check_shapes({n: np.shape(a) for n, a in weights.items()}, shapes)
+    return {n: np.asarray(a, dtype=np.float32) for n, a in weights.items()}
+
+
 class NumpyPolicy:
     """The policy's forward pass in float32 numpy, for the vehicle interactor's per-step inference."""
 
     def __init__(self, weights: WireWeights | Mapping[str, np.ndarray], hidden: int = 64) -> None:
-        shapes = expected_shapes(hidden)
-        if isinstance(weights, WireWeights):
-            arrays = wire_to_arrays(weights, shapes)
-        else:
-            check_shapes({n: np.shape(a) for n, a in weights.items()}, shapes)
-            arrays = {n: np.asarray(a, dtype=np.float32) for n, a in weights.items()}
-        # The input scaling is folded into the first layer: (x / s) W1ᵀ = x (W1 / s)ᵀ.
-        self._w1 = np.ascontiguousarray((arrays["fc1.weight"] / FEATURE_SCALE).T)
-        self._w2 = np.ascontiguousarray(arrays["fc2.weight"].T)
-        self._w3 = np.ascontiguousarray(arrays["out.weight"][0])
-        self._b1, self._b2, self._b3 = arrays["fc1.bias"], arrays["fc2.bias"], np.float32(arrays["out.bias"][0])
-        self._n1 = (arrays["norm1.weight"], arrays["norm1.bias"])
-        self._n2 = (arrays["norm2.weight"], arrays["norm2.bias"])
+        c = inference_constants(checked_arrays(weights, hidden))
+        self._w1, self._w2, self._w3 = c["w1"], c["w2"], c["w3"]
+        self._b1, self._b2, self._b3 = c["b1"], c["b2"], c["b3"]
+        self._n1 = (c["g1"], c["be1"])
+        self._n2 = (c["g2"], c["be2"])
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
         """Actions of shape (n,) for states of shape (n, 24) (or (24,), giving shape (1,))."""

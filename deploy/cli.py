@@ -24,6 +24,7 @@ class CommandSpec:
     module: str
     attr: str
     needs: tuple[str, ...] = ()
+    hint: str = "the lean image has no trainer: use the trainer image, or `pip install ducf` in full"
 
     def missing(self) -> list[str]:
         return [name for name in (self.module.split(".")[0], *self.needs) if importlib.util.find_spec(name) is None]
@@ -43,6 +44,7 @@ COMMANDS: dict[str, CommandSpec] = {
     "chaos": CommandSpec("deploy.chaos", "chaos"),
     "experiment": CommandSpec("experiments.cli", "experiment", ("edge_trainer", "torch", "matplotlib")),
     "eval": CommandSpec("deploy.commands", "eval_", ("vehicle_interactor",)),
+    "export": CommandSpec("deploy.export", "export", ("onnx",), "pip install 'ducf[onnx]'"),
 }
 
 
@@ -57,8 +59,7 @@ def _missing_command(name: str, missing: list[str]):
     """Stands in for a command this installation cannot run: one line saying why, exit 2."""
 
     def refuse(ctx: typer.Context) -> None:
-        typer.echo(f"ducf {name} needs {', '.join(missing)}, which this installation lacks "
-                   f"(the lean image has no trainer: use the trainer image, or `pip install ducf` in full)", err=True)
+        typer.echo(f"ducf {name} needs {', '.join(missing)}, which this installation lacks ({COMMANDS[name].hint})", err=True)
         raise typer.Exit(2)
 
     return _single(name, refuse, hidden=True, add_help_option=False,
