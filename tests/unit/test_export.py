@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import subprocess
 import sys
 
@@ -123,3 +124,18 @@ def test_ducf_export_command_writes_the_file_and_refuses_bad_models_in_one_line(
     assert "export" not in cli.LazyCommands().list_commands(None)
     refused = CliRunner().invoke(cli.app, ["export", "--onnx", "x.onnx", "--model", str(model)])
     assert refused.exit_code == 2 and "ducf[onnx]" in refused.output
+
+
+def test_the_readme_lines_drive_with_an_exported_model(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium", reason="the README's lines drive the Gymnasium environment: pip install -e '.[rl]'")
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    code = readme.split("Driving with the exported model:\n\n```python\n", 1)[1].split("```", 1)[0]
+    assert len(code.strip().splitlines()) == 5
+    model = write_model_file(tmp_path / "m.ducf", GlobalModel(run_id=RUN, round=0, version=1,
+                                                              weights=weights_to_wire(weights(7)), strategy="density"))
+    export_onnx(model, tmp_path / "policy.onnx")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["terminated"] or scope["truncated"]
+    assert scope["info"]["exited"] or scope["info"]["collided"]
