@@ -172,7 +172,7 @@ def eval_(
     """Evaluate a model file: collisions, velocity and discomfort per density and mode, on held-out seeds."""
     from common.codec import CodecError
     from common.model_file import read_model_message
-    from deploy.launcher import EVAL_MODES, evaluate
+    from vehicle_interactor.evaluation import EVAL_MODES, evaluate
 
     setup_logging(False, "WARNING")
     cfg = daemon_config(config, set_, None)

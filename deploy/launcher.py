@@ -175,7 +175,7 @@ class Processes:
                 "stats_missing": sum(s is None for s in stats)}
 
 
-SUMMED = ("generated", "uploaded", "discarded", "bytes_sent", "received", "bytes_received", "forfeited_steps", "late_updates")
+SUMMED = ("generated", "uploaded", "discarded", "bytes_sent", "received", "bytes_received", "forfeited_steps")
 JOINED = ("updates", "episodes", "rounds")
 
 
@@ -275,42 +275,6 @@ def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: l
         "global_version": vi.get("global_version", 0),  # the global model the vehicles drove last
         "shield": vi.get("shield", {}),  # mode dagger: model-driven vehicle steps, all vehicle steps, take-overs
     }
-
-
-EVAL_MODES = ("rule", "model+rule", "model")
-HELD_OUT_SEED = 101  # evaluation seeds 101, 102, …: no training run uses them (vehicles seed vehicle.seed·100003 + episode)
-
-
-def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int,
-             modes: tuple[str, ...] = EVAL_MODES, backend: str = "ducf") -> list[dict]:
-    """Drive a model in each mode at each density on held-out seeds (run as one batch), beside the rule;
-    ``backend="sumo"`` moves the vehicles in SUMO instead (vehicle_interactor.sumo_backend, same seeds)."""
-    import numpy as np
-
-    from common.policy import NumpyPolicy
-    from vehicle_interactor.world import World
-
-    policy = NumpyPolicy(weights, hidden=cfg.learning.hidden)
-    held_out = list(range(HELD_OUT_SEED, HELD_OUT_SEED + seeds))
-    rows = []
-    for density in densities:
-        for mode in modes:
-            if backend == "sumo":
-                from vehicle_interactor.sumo_backend import run_sumo
-
-                runs, _ = run_sumo(cfg, [density] * seeds, held_out, seconds, mode, policy)
-            else:
-                runs = World(cfg, [density] * seeds, seed=held_out).run(seconds, mode=mode, model=policy)
-            row = {"density": density, "mode": mode, "seeds": seeds, "seconds": seconds,
-                   "vehicles": int(sum(r["vehicles"] for r in runs)), "collided": int(sum(r["collided"] for r in runs))}
-            if backend == "sumo":
-                row["backend"] = backend
-                row["sumo_collided"] = int(sum(r["sumo_collided"] for r in runs))
-            for key in ("collision_ratio", "mean_velocity", "discomfort_per_step", "discomfort_sum"):
-                row[key] = float(np.mean([r[key] for r in runs]))
-            rows.append(row)
-            event(log, "evaluated", **row)
-    return rows
 
 
 def run_key_set(directory: Path, intersections: list[str]) -> tuple[dict[str, Path], Path]:
@@ -424,6 +388,8 @@ def run_up(
     if final is not None:
         summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
+            from vehicle_interactor.evaluation import evaluate
+
             densities = evaluate_densities or [d for _, d in intersections]
             summary["evaluation"] = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

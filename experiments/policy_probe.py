@@ -21,7 +21,7 @@ import numpy as np
 from common.config import load_config
 from common.policy import FEATURE_SCALE, NumpyPolicy
 from common.runtime import event, setup_logging
-from deploy.launcher import evaluate
+from vehicle_interactor.evaluation import evaluate
 
 log = logging.getLogger("ducf.experiments.policy_probe")
 DENSITIES = [300.0, 900.0, 1500.0, 2100.0]

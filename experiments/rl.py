@@ -9,7 +9,7 @@ exploration noise (Gaussian, or Ornstein-Uhlenbeck per vehicle); each agent's st
 DDPG (target networks, soft update). The reward is the environment's (`config.reward`'s terms) with
 DDPG's weights, `DDPGParams.reward`. The actor *is* the project's
 policy (`edge_trainer.policy_net.PolicyNet`), so its weights drive `common.policy.NumpyPolicy` and
-`deploy.launcher.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
+`vehicle_interactor.evaluation.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
 docs/DESIGN-CHOICES.md, "RL benchmark (DDPG)". Each episode is a fresh `World` with its own seed
 (never one of the evaluation's held-out seeds).
 """
@@ -316,7 +316,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write curve, evaluation and config as JSON here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
-    from deploy.launcher import evaluate
+    from vehicle_interactor.evaluation import evaluate
 
     cfg = load_config(overrides=args.sets)
     started = time.perf_counter()

@@ -32,7 +32,7 @@ from common.config import load_config
 from common.model_file import read_model_message
 from common.policy import NumpyPolicy
 from common.runtime import event, setup_logging
-from deploy.launcher import HELD_OUT_SEED
+from vehicle_interactor.evaluation import HELD_OUT_SEED
 from experiments.stats import mean_ci
 from vehicle_interactor.sumo_backend import BASELINE_JUNCTIONS, SUMO_MODES, free_flow_time, run_sumo, with_delays
 
