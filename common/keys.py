@@ -16,6 +16,9 @@ _ID_RE = re.compile(_ID)
 _EXPERIENCE_RE = re.compile(f"{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience")
 _CLOUD_UPDATE_RE = re.compile(f"{PREFIX}/cloud/update/({_ID})")
 _ALIVE_RE = re.compile(f"{PREFIX}/alive/({_ID})/({_ID})")
+#: the leaf of every key under ``ducf/edge/<x>/`` (an experience key has its vehicle in between)
+EDGE_LEAVES = ("experience", "experience_batch", "clock", "model", "threshold", "metrics")
+_EDGE_RE = re.compile(f"{PREFIX}/edge/({_ID})/(?:vehicle/{_ID}/(experience)|(experience_batch|clock|model|threshold|metrics))")
 
 ROLE_VI = "vehicle"
 ROLE_ET = "trainer"
@@ -132,6 +135,13 @@ def parse_cloud_update_key(key: object) -> str:
     """The intersection id of a ``ducf/cloud/update/<x>`` key."""
     (x,) = _parse(_CLOUD_UPDATE_RE, key, f"a cloud update key ({PREFIX}/cloud/update/<x>)")
     return x
+
+
+def parse_edge_key(key: object) -> tuple[str, str]:
+    """``(intersection, leaf)`` of any key this module builds under ``ducf/edge/<x>/`` (the leaf is one of
+    :data:`EDGE_LEAVES`): what a monitor needs to count traffic per intersection and kind."""
+    x, experience, leaf = _parse(_EDGE_RE, key, f"an edge key ({PREFIX}/edge/<x>/<{'|'.join(EDGE_LEAVES)}>)")
+    return x, experience or leaf
 
 
 def parse_alive_key(key: object) -> tuple[str, str]:

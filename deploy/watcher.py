@@ -25,23 +25,29 @@ log = logging.getLogger("ducf.up")
 MAX_METRICS_BYTES = 4096  # an EdgeMetrics message is a few hundred bytes
 
 
+#: the link each edge key travels on (common/keys.py parses the key)
+EDGE_LINKS = {"experience": "VI->ET", "clock": "VI->ET", "experience_batch": "VI->ET",
+              "model": "ET->VI", "threshold": "ET->VI", "metrics": "VI->monitor"}
+
+
 def classify(key: str) -> tuple[str, str, str | None] | None:
     """(link, kind, intersection) of a key: the tier-to-tier link it travels on, its kind (an edge key's
     leaf, a cloud key's name) and the intersection it names (None for the round and the global model);
     None for a key on no link. The one place that maps keys to links."""
-    parts = key.split("/")
-    if parts[:2] == ["ducf", "edge"] and len(parts) >= 4:
-        leaf = parts[-1]
-        if leaf in ("experience", "clock", "experience_batch"):
-            return "VI->ET", leaf, parts[2]
-        if leaf in ("model", "threshold"):
-            return "ET->VI", leaf, parts[2]
-        if leaf == "metrics":
-            return "VI->monitor", leaf, parts[2]
-    if key.startswith("ducf/cloud/update/"):
-        return "ET->CA", parts[2], key.split("/", 3)[3]
-    if key in (keys.CLOUD_ROUND, keys.cloud_model()):
-        return "CA->ET", parts[2], None
+    try:
+        x, leaf = keys.parse_edge_key(key)
+    except ValueError:
+        pass
+    else:
+        return EDGE_LINKS[leaf], leaf, x
+    try:
+        return "ET->CA", "update", keys.parse_cloud_update_key(key)
+    except ValueError:
+        pass
+    if key == keys.CLOUD_ROUND:
+        return "CA->ET", "round", None
+    if key == keys.cloud_model():
+        return "CA->ET", "model", None
     return None
 
 

@@ -32,6 +32,32 @@ def test_parse_round_trips(x, vid):
     assert keys.parse_experience_key(keys.experience(x, vid)) == (x, vid)
     assert keys.parse_cloud_update_key(keys.cloud_update(x)) == x
     assert keys.parse_alive_key(keys.alive(x, vid)) == (x, vid)
+    assert keys.parse_edge_key(keys.experience(x, vid)) == (x, "experience")
+    for build, leaf in ((keys.experience_batch, "experience_batch"), (keys.edge_clock, "clock"), (keys.edge_model, "model"),
+                        (keys.edge_threshold, "threshold"), (keys.edge_metrics, "metrics")):
+        assert keys.parse_edge_key(build(x)) == (x, leaf)
+
+
+@pytest.mark.parametrize("key", ["ducf/edge/x1", "ducf/edge/x1/other", "ducf/edge/x1/vehicle/v/model", "ducf/edge/a*/model",
+                                 "ducf/edge/x1/model/extra", "ducf/cloud/update/x1", "other/edge/x1/model"])
+def test_parse_edge_key_refuses_other_keys(key):
+    with pytest.raises(ValueError, match="is not an edge key"):
+        keys.parse_edge_key(key)
+
+
+def test_watcher_links_cover_every_edge_leaf():
+    """deploy.watcher.classify maps each leaf common/keys.py parses to a link, and each cloud key by name."""
+    from deploy.watcher import EDGE_LINKS, classify
+
+    assert set(EDGE_LINKS) == set(keys.EDGE_LEAVES)
+    assert classify(keys.experience("A", "v1")) == ("VI->ET", "experience", "A")
+    assert classify(keys.edge_threshold("B")) == ("ET->VI", "threshold", "B")
+    assert classify(keys.edge_metrics("C")) == ("VI->monitor", "metrics", "C")
+    assert classify(keys.cloud_update("D")) == ("ET->CA", "update", "D")
+    assert classify(keys.CLOUD_ROUND) == ("CA->ET", "round", None)
+    assert classify(keys.cloud_model()) == ("CA->ET", "model", None)
+    for other in (keys.alive(keys.ROLE_VI, "A"), keys.stats(keys.ROLE_ET, "A"), "ducf/edge/A/vehicle/v*/experience"):
+        assert classify(other) is None
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "a*", "$x", "a b", "é", "a\n", None, 3, "a" * 65, "v" * 60_000])
