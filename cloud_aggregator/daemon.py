@@ -30,7 +30,7 @@ from common.codec import RejectCounter, encode, weights_to_wire
 from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes, initial_arrays
-from common.runtime import StopFlag, event, wait_until
+from common.runtime import EXIT_QUORUM, GaveUp, StopFlag, event, wait_until
 from common.signing import Signer
 from common.validation import Bounds, decode_model, local_update_problem
 from common.wire_limits import limits_from_config
@@ -40,8 +40,10 @@ from cloud_aggregator.strategies import FitResult, make_strategy, update_norm
 log = logging.getLogger("ducf.aggregator")
 
 
-class QuorumError(RuntimeError):
-    """Rounds kept missing their quorum: too few edge trainers answered."""
+class QuorumError(GaveUp):
+    """Rounds kept missing their quorum: too few edge trainers answered (exit code 4)."""
+
+    exit_code = EXIT_QUORUM
 
 
 def load_or_create_run_id(directory: str | Path) -> str:

@@ -27,6 +27,30 @@ EXIT_USAGE = 2  # bad option or config value: fix the command line or the TOML f
 EXIT_NO_ROUTER = 3  # could not reach the Zenoh router in time
 EXIT_QUORUM = 4  # the aggregator could not gather a quorum of trainers
 
+#: the one table of what a daemon's exit code means (docs and `run_daemon` read it; tests check it is complete)
+EXIT_CODES = {
+    EXIT_OK: "done, or stopped by a signal",
+    EXIT_ERROR: "an unexpected failure (a bug): the log has the traceback",
+    EXIT_USAGE: "bad option or config value",
+    EXIT_NO_ROUTER: "no Zenoh router answered in time",
+    EXIT_QUORUM: "the aggregator could not gather a quorum of trainers",
+}
+
+
+class GaveUp(RuntimeError):
+    """A daemon stopped on purpose: the subclass carries the exit code that tells its supervisor why, so
+    `run_daemon` maps an exception to a code without knowing the tiers (common imports no tier)."""
+
+    exit_code = EXIT_ERROR
+
+
+def exit_code_of(exc: BaseException) -> int:
+    """The exit code ``exc`` ends a daemon with: its own ``exit_code`` (a :class:`GaveUp`), 2 for bad input
+    (a ValueError), else 1."""
+    if isinstance(exc, GaveUp):
+        return exc.exit_code
+    return EXIT_USAGE if isinstance(exc, ValueError) else EXIT_ERROR
+
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", envvar="DUCF_CONFIG", help="TOML config file")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override a config value, e.g. learning.lr=5e-4")]
 ConnectOpt = Annotated[
@@ -250,7 +274,8 @@ def serve_stats(session, daemon):
 def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None) -> None:
     """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats.
 
-    Exit codes: 0 done or stopped by a signal, 2 bad config, 3 no router in time, 4 no quorum, 1 a bug.
+    Exit codes: :data:`EXIT_CODES` (0 done or stopped by a signal, 2 bad config, 3 no router in time,
+    4 no quorum, 1 a bug); an exception's code is :func:`exit_code_of`.
     """
     logger = logging.getLogger(f"ducf.{name}")
     event(logger, "starting", daemon=name, config=masked(cfg))
@@ -276,10 +301,10 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         raise
     except ValueError as exc:
         event(logger, "bad_input", logging.ERROR, reason=str(exc))
-        code = EXIT_USAGE
+        code = exit_code_of(exc)
     except RuntimeError as exc:
         event(logger, "gave_up", logging.ERROR, reason=str(exc))
-        code = EXIT_QUORUM if type(exc).__name__ == "QuorumError" else EXIT_ERROR
+        code = exit_code_of(exc)
     except Exception:
         logger.exception("crashed")
         code = EXIT_ERROR
