@@ -138,14 +138,14 @@ class EdgeModel(_Wire):
 
 
 class Threshold(_Wire):
-    """Loss threshold Th of Eq. 13 (None: upload everything) for vehicles of one intersection."""
+    """Loss threshold Th of Eq. 13 (None: upload everything) for vehicles of one intersection. It carries
+    Th alone, not the share p it was computed with: a vehicle compares losses with Th and nothing else."""
 
     schema_version: Literal[2] = SCHEMA_VERSION
     kind: Literal["threshold"] = "threshold"
     intersection: IntersectionId
     threshold: NonNeg | None
     model_version: Count
-    discard_factor: Annotated[float, Field(ge=0, lt=1)]
     trained_sim_time: NonNeg = 0.0  # sim seconds of experience the trainer's steps stand for (flow control)
     train_steps: Count = 0
 

@@ -469,7 +469,6 @@ class EdgeTrainer:
             intersection=self.x,
             threshold=self.threshold,
             model_version=self.version,
-            discard_factor=self.cfg.learning.discard_factor,
             trained_sim_time=self.covered,
             train_steps=self.trainer.step,
         )

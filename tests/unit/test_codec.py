@@ -51,7 +51,7 @@ def samples() -> list:
         ExperienceBatch(intersection="x1", vehicle_ids=["a", "b"],
                         records=experience_records(np.zeros((2, 24)), [1, 2], [np.nan, 0.5], 0.2, 1).tobytes()),
         EdgeModel(intersection="x1", version=4, weights=w),
-        Threshold(intersection="x1", threshold=None, model_version=0, discard_factor=0.3),
+        Threshold(intersection="x1", threshold=None, model_version=0),
         EdgeMetrics(intersection="x1", episode=2, sim_time=120.0, vehicles=40, collided=0, collision_ratio=0.0,
                     mean_velocity=12.5, discomfort_sum=300.0, discomfort_per_step=6.2, waiting=1, generated=4000,
                     uploaded=1200, discarded=2800, bytes_sent=280000),

@@ -192,7 +192,7 @@ def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, upd
 def test_vehicle_uses_only_plausible_models_and_thresholds(tmp_path, thresholds, models, edits):
     vi = VehicleInteractor(config(tmp_path), FakeSession(), "A", 300.0, StopFlag(install=False))
     vi.sim_clock, vi.resumed = 100.0, True
-    th = raw(Threshold(intersection="A", threshold=0.1, model_version=1, discard_factor=0.1, trained_sim_time=50.0))
+    th = raw(Threshold(intersection="A", threshold=0.1, model_version=1, trained_sim_time=50.0))
     payloads = [("th", msgpack.packb(th | {"threshold": t, "trained_sim_time": tt, "train_steps": n, "intersection": x}))
                 for t, tt, n, x in thresholds]
     good_model = raw(EdgeModel(intersection="A", version=1, weights=weights()))

@@ -72,7 +72,7 @@ def test_message_problems():
     assert round_start_problem(B, RoundStart(**(start | {"strategy": "evil"})), w, {"density"}) == "unknown_strategy"
     assert round_start_problem(B, RoundStart(**(start | {"deadline_s": 1e9})), w, {"density"}) == "deadline_out_of_range"
     assert round_start_problem(B, RoundStart(**(start | {"round": 10**15})), w, {"density"}) == "count_out_of_range"
-    th = dict(intersection="A", threshold=0.1, model_version=1, discard_factor=0.1, trained_sim_time=10.0)
+    th = dict(intersection="A", threshold=0.1, model_version=1, trained_sim_time=10.0)
     assert threshold_problem(B, Threshold(**th)) is None
     assert threshold_problem(B, Threshold(**(th | {"threshold": 1e39}))) == "threshold_out_of_range"
     assert threshold_problem(B, Threshold(**(th | {"trained_sim_time": 1e300}))) == "sim_time_out_of_range"
