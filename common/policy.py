@@ -7,11 +7,15 @@ names and shapes every weight set must match, the initial weights (:func:`initia
 the aggregator never import torch. The edge trainer trains the same network in torch
 (:mod:`edge_trainer.policy_net`; a test checks both forward passes agree).
 
-State layout (d = 24, fixed by the wire format): ego [position = signed distance to the intersection
-centre (m; 150 at entry, decreasing), velocity (m/s), acceleration (m/s²), last action (m/s²)], then
-5 neighbours × [gap = neighbour's projected position − ego position (m; 200 when absent), velocity,
-acceleration, last action]. The network divides its input by :data:`FEATURE_SCALE` (a fixed constant,
-not trained and not part of the wire weights) so every feature is O(1).
+State layout (d = 24 = 6 blocks of 4, fixed by the wire format; config `state.features`): ego
+[position = signed distance to the intersection centre (m; 150 at entry, decreasing), velocity (m/s),
+acceleration (m/s²), last action (m/s²)], then neighbours × [gap = neighbour's projected position − ego
+position (m; 200 when absent), velocity, acceleration, last action]. The default layout, ``reservation``,
+has 4 neighbours and, as the last block, the ego's slot reservation [slack (m), the mean speed the slot
+asks for (m/s), time to the slot (s), 1 if it holds one] (`vehicle_interactor.cyber_lane.
+reservation_features`), what the default expert decides from; the paper's layout, ``paper``, has 5
+neighbours. The network divides its input by :data:`FEATURE_SCALE` (a fixed constant, the same for
+both layouts, not trained and not part of the wire weights) so every feature is O(1).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ def evaluate(cfg, weights, densities: list[float], seconds: float, seeds: int,
              modes: tuple[str, ...] = EVAL_MODES, backend: str = "ducf") -> list[dict]:
     """Drive a model in each mode at each density on held-out seeds (run as one batch), beside the rule;
     ``backend="sumo"`` moves the vehicles in SUMO instead (vehicle_interactor.sumo_backend, same seeds)."""
-    from vehicle_interactor.world import World  # the compiled engine loads only when something is evaluated
+    from vehicle_interactor.world import World  # the World (and numba with it) loads only when something is evaluated
 
     policy = NumpyPolicy(weights, hidden=cfg.learning.hidden)
     held_out = list(range(HELD_OUT_SEED, HELD_OUT_SEED + seeds))

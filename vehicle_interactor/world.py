@@ -7,8 +7,10 @@ PettingZoo and Gymnasium environments of `vehicle_interactor.env`) can give some
 accelerations through the same action path as the driving modes. Everything heavy is a pure function
 over (intersection, lane, slot) arrays from this package (`cyber_lane`, `rule`, `physics`, `metrics`);
 the World only keeps the state. Two engines step it: ``numpy`` calls those functions (the reference,
-easy to read), ``compiled`` (the default) calls their compiled equivalents in `kernels`, which give
-the same results bit for bit in a fraction of the time (tests/unit/test_kernels.py).
+easy to read), ``compiled`` calls their compiled equivalents in `kernels`, which give the same results
+bit for bit in a fraction of the time (tests/unit/test_kernels.py). A World built directly (experiments,
+benchmarks, `ducf sim`/`eval`) defaults to ``compiled``; the vehicle daemon takes `vehicle.engine` from
+its config, whose default is ``numpy`` (a smaller process: numba is never imported).
 """
 
 from __future__ import annotations
