@@ -25,7 +25,7 @@ def drive(arrays, seconds: float, sets: dict) -> tuple[list[int], float]:
 
     world = World(load_config(None, sets), [2100.0] * 3 + [900.0] * 3, seed=list(range(70, 76)))
     policy = NumpyPolicy(arrays)
-    for _ in range(int(round(seconds / world.world.dt))):
+    for _ in range(int(round(seconds / world.world_params.dt))):
         world.step("dagger", policy, model_share=1.0)
     driven, _, take_overs = world.shield_stats
     return [m["collided"] for m in world.metrics()], take_overs / max(driven, 1)

@@ -115,10 +115,10 @@ def step_reward(velocity: np.ndarray, jerk: np.ndarray, min_gap: np.ndarray, new
 def outcome_rewards(world: World, out: StepOutcome, weights: RewardParams) -> np.ndarray:
     """step_reward of every row of an advance, the proximity term read from the fleet right after it."""
     if weights.w_gap > 0:
-        gap = nearest_distance(world.fleet, world.world)[out.where]
+        gap = nearest_distance(world.fleet, world.world_params)[out.where]
     else:
         gap = np.full(out.velocity.shape, np.inf)
-    return step_reward(out.velocity, out.jerk, gap, out.new_collision, weights, world.world)
+    return step_reward(out.velocity, out.jerk, gap, out.new_collision, weights, world.world_params)
 
 
 def vehicle_bound(world: WorldParams, seconds: float) -> int:
@@ -181,7 +181,7 @@ def render_world(render_mode: str | None, world: World | None, colour_of: Mappin
     ids, collided = f.vehicle_id[0, lane, slot], f.collided[0, lane, slot]
     colours = np.array([COLLIDED_COLOUR if c else colour_of.get(int(i), default) for i, c in zip(ids, collided)],
                        dtype=np.uint8).reshape(-1, 3)
-    return draw_intersection(world.world, lane, f.position[0, lane, slot], colours, size)
+    return draw_intersection(world.world_params, lane, f.position[0, lane, slot], colours, size)
 
 
 def _rows(seen: StepExperience) -> dict[str, int]:

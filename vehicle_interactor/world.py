@@ -97,14 +97,14 @@ class World:
         if (densities < 0).any() or not np.isfinite(densities).all():
             raise ValueError(f"densities must be finite and ≥ 0 veh/lane/hour, got {densities.tolist()}")
         self.config = config
-        self.world, self.rule = config.world, config.rule
+        self.world_params, self.rule = config.world, config.rule
         self.densities = densities
         b = densities.size
         seeds = [[int(seed), i] for i in range(b)] if np.isscalar(seed) else [[int(s), 0] for s in seed]
         if len(seeds) != b:
             raise ValueError("one seed per intersection is needed")
         self.arrivals = ArrivalProcess(
-            densities, [np.random.default_rng(np.random.SeedSequence(s)) for s in seeds], self.world.headway_floor
+            densities, [np.random.default_rng(np.random.SeedSequence(s)) for s in seeds], self.world_params.headway_floor
         )
         self.engine = engine
         self.fleet = Fleet.empty(b, capacity)
@@ -135,7 +135,7 @@ class World:
 
     @property
     def time(self) -> float:
-        return self.step_index * self.world.dt
+        return self.step_index * self.world_params.dt
 
     # ------------------------------------------------------------------ one step
     def step(self, mode: str = "rule", model: Model | None = None, want_experience: bool = False,
@@ -194,7 +194,7 @@ class World:
         self._advance(action)
         collided, acceleration = f.collided[at], f.acceleration[at]
         return StepOutcome(at, f.position[at], f.velocity[at], acceleration, f.last_action[at],
-                           (acceleration - was_accelerating) / self.world.dt, collided, collided & ~was_collided, ~f.active[at])
+                           (acceleration - was_accelerating) / self.world_params.dt, collided, collided & ~was_collided, ~f.active[at])
 
     def _advance(self, action: np.ndarray) -> None:
         p, self._pending = self._pending, None
@@ -210,7 +210,7 @@ class World:
             self._collide_and_exit(p.fleet, self.time)
 
     def run(self, seconds: float, mode: str = "rule", model: Model | None = None) -> list[dict]:
-        for _ in range(int(round(seconds / self.world.dt))):
+        for _ in range(int(round(seconds / self.world_params.dt))):
             self.step(mode, model)
         return self.metrics()
 
@@ -250,7 +250,7 @@ class World:
         self.queue_head[:] = 0
 
     def _enter_vehicles(self, now: float) -> None:
-        w = self.world
+        w = self.world_params
         waiting = self.queue_count > 0
         if not waiting.any():
             return
@@ -263,7 +263,7 @@ class World:
 
     def _admit(self, bs: np.ndarray, lanes: np.ndarray, now: float) -> None:
         """Move the queue heads of (bs[i], lanes[i]) into free slots (lanes of one call never cross)."""
-        w, fleet = self.world, self.fleet
+        w, fleet = self.world_params, self.fleet
         plan = np.full(bs.size, np.nan)
         if self.rule.variant == "default":
             plan, feasible = plan_slots(fleet, bs, lanes, now, w, self.rule)
@@ -298,7 +298,7 @@ class World:
 
     def _observe_numpy(self, now: float, want_state: bool) -> tuple[np.ndarray | None, np.ndarray]:
         """observe() on the numpy reference: entry, then the cyber lane that the rule and the state share."""
-        w, r = self.world, self.rule
+        w, r = self.world_params, self.rule
         self._enter_vehicles(now)
         k = self.fleet.used_slots()
         fleet = self.fleet.view(k)
@@ -316,7 +316,7 @@ class World:
 
     def _move(self, fleet: Fleet, executed: np.ndarray) -> None:
         """Eq. 1 and the jerk tally for the active slots of `fleet`, under one action per active slot."""
-        w, active = self.world, fleet.active
+        w, active = self.world_params, fleet.active
         action = np.zeros(active.shape)
         action[active] = executed
         position, velocity, acceleration, command = kinematics(fleet.position, fleet.velocity, action, w)
@@ -340,7 +340,7 @@ class World:
         if self.config.learning.shield:
             lead_gap, lead_v = own_lane_leader(fleet, egos)
             breaks = shield_breaks(a_model, a_rule, fleet.position[egos], fleet.velocity[egos], fleet.plan_time[egos], now,
-                                   lead_gap, lead_v, self.world, self.rule)
+                                   lead_gap, lead_v, self.world_params, self.rule)
             self.shield_stats[2] += int((driven & breaks).sum())
         self.shield_stats[0] += int(driven.sum())
         return dagger_actions(a_model, a_rule, driven, breaks)
@@ -350,10 +350,10 @@ class World:
         if self.config.state.features == "reservation" and state.shape[0]:
             b, lane, slot = egos
             state[:, -FEATURES_PER_VEHICLE:] = reservation_features(
-                fleet.plan_time[b, lane, slot], fleet.position[b, lane, slot], now, self.world.conflict_offset, self.world.v_max)
+                fleet.plan_time[b, lane, slot], fleet.position[b, lane, slot], now, self.world_params.conflict_offset, self.world_params.v_max)
 
     def _collide_and_exit(self, fleet: Fleet, now: float) -> None:
-        w = self.world
+        w = self.world_params
         hit = self._collisions(fleet)
         count_new_collisions(self.tally, hit & ~fleet.collided)
         fleet.collided |= hit
@@ -369,7 +369,7 @@ class World:
 
     def _collisions(self, fleet: Fleet) -> np.ndarray:
         """(B, 4, K) bool: who is in a collision after the step (the SUMO backend asks SUMO instead)."""
-        return colliding(fleet, self.world)
+        return colliding(fleet, self.world_params)
 
     # ------------------------------------------------------------------ the compiled engine
     def _observe_compiled(self, now: float, want_state: bool) -> tuple[np.ndarray | None, np.ndarray]:
@@ -425,13 +425,13 @@ class World:
         """The paper rule's Eqs. 8–12 in numpy (rule.paper_action) from the kernel's neighbours."""
         f, at = self.fleet, (egos[0], egos[1], egos[2])
         near = FrontBack(fb[:, 0], fb[:, 1], fb[:, 2], fb[:, 3], fb[:, 4])
-        return paper_action(near, fb[:, 5], fb[:, 6], f.velocity[at], f.position[at], self.world, self.rule)
+        return paper_action(near, fb[:, 5], fb[:, 6], f.velocity[at], f.position[at], self.world_params, self.rule)
 
     # ------------------------------------------------------------------ trajectory export support
     def _record_rows(self, fleet: Fleet, now: float, mask: np.ndarray) -> None:
         """One trajectory row per vehicle in `mask` (the vehicles controlled in the step just taken)."""
         b, lane, _ = np.nonzero(mask)
-        x, y = vehicle_xy(fleet, self.world)
+        x, y = vehicle_xy(fleet, self.world_params)
         fields = (fleet.vehicle_id, lane, fleet.position, x, y, fleet.velocity, fleet.acceleration)
         rows = np.column_stack([np.full(b.size, now), b, *(f if f is lane else f[mask] for f in fields)])
         self.trajectory.append(rows)

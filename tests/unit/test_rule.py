@@ -37,7 +37,7 @@ def test_arrival_bounds():
 
 def conflict_point_times(world, steps):
     """(conflict point, time) of every first/second conflict-point passage, measured."""
-    o = world.world.conflict_offset
+    o = world.world_params.conflict_offset
     passages = []
     for _ in range(steps):
         f = world.fleet
