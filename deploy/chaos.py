@@ -250,7 +250,7 @@ class PoisonedTrainer:
     def __init__(self, session, intersection: str, kind: str, density: float) -> None:
         if kind not in POISONS:
             raise ValueError(f"unknown poison {kind!r}; choose one of {', '.join(POISONS)}")
-        self.session, self.x, self.kind, self.density = session, intersection, kind, density
+        self.session, self.intersection, self.kind, self.density = session, intersection, kind, density
         self.answered: set[tuple[str, int]] = set()
         self._pending: list[bytes] = []
         self._lock = threading.Lock()
@@ -267,15 +267,15 @@ class PoisonedTrainer:
         if (msg.run_id, msg.round) in self.answered:
             return
         self.answered.add((msg.run_id, msg.round))
-        update = LocalUpdate(run_id=msg.run_id, round=msg.round, intersection=self.x, density=self.density, samples=1000,
+        update = LocalUpdate(run_id=msg.run_id, round=msg.round, intersection=self.intersection, density=self.density, samples=1000,
                              train_loss=0.01, steps=1, weights=weights_to_wire(poisoned_arrays(self.kind, wire_to_arrays(msg.weights))),
                              state_features=msg.state_features)
-        self.session.put(keys.cloud_update(self.x), encode(update))
+        self.session.put(keys.cloud_update(self.intersection), encode(update))
         log.info("poisoned_update round=%d kind=%s density=%g", msg.round, self.kind, self.density)
 
     def run(self, seconds: float, stop: Callable[[], bool] = lambda: False) -> int:
         sub = self.session.declare_subscriber(keys.CLOUD_ROUND, self.on_round)
-        token = self.session.liveliness().declare_token(keys.alive(keys.ROLE_ET, self.x))
+        token = self.session.liveliness().declare_token(keys.alive(keys.ROLE_ET, self.intersection))
         deadline = time.monotonic() + seconds
         try:
             while time.monotonic() < deadline and not stop():

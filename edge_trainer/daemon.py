@@ -65,11 +65,11 @@ class EdgeTrainer:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
         if density <= 0:
             raise ValueError(f"density must be > 0, got {density}")
-        self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
+        self.cfg, self.session, self.intersection, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.bounds = Bounds.from_config(cfg)
         self.shapes = expected_shapes(cfg.learning.hidden)
-        self._experience_prefix = keys.experience_prefix(self.x)
-        self.store = ExperienceStore(Path(cfg.store.path) / f"{self.x}.sqlite", cfg.store.max_records, self.bounds)
+        self._experience_prefix = keys.experience_prefix(self.intersection)
+        self.store = ExperienceStore(Path(cfg.store.path) / f"{self.intersection}.sqlite", cfg.store.max_records, self.bounds)
         self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
         meta = self.store.get_meta
         count_ok = lambda v: type(v) is int and 0 <= v <= 2**40  # noqa: E731
@@ -148,7 +148,7 @@ class EdgeTrainer:
         msg = self.rejects.decode(payload, ExperienceBatch, "experience_batch")
         if msg is None:
             return
-        if msg.intersection != self.x:
+        if msg.intersection != self.intersection:
             return self.rejects.refuse("experience_batch", "wrong_intersection", msg.intersection)
         try:
             decode_experiences(msg.records, self._features)
@@ -173,7 +173,7 @@ class EdgeTrainer:
         msg = self.rejects.decode(sample.payload, Clock, "clock")
         if msg is None:
             return
-        problem = "wrong_intersection" if msg.intersection != self.x else clock_problem(self.bounds, msg)
+        problem = "wrong_intersection" if msg.intersection != self.intersection else clock_problem(self.bounds, msg)
         lead = self.cfg.learning.max_lead_s
         if problem is None and msg.run_id == self.clock_run and msg.sim_time < self.clock:
             problem = "clock_backwards"  # a restart is announced by a new run id
@@ -229,7 +229,7 @@ class EdgeTrainer:
         if problem is not None:
             self.rejects.refuse("round_start", problem, f"round={msg.round}")
         if resend is not None:
-            self.session.put(keys.cloud_update(self.x), resend, congestion_control=zenoh.CongestionControl.BLOCK)
+            self.session.put(keys.cloud_update(self.intersection), resend, congestion_control=zenoh.CongestionControl.BLOCK)
             self.updates_resent += 1
             event(log, "update_resent", round=msg.round)
 
@@ -283,15 +283,15 @@ class EdgeTrainer:
         self.cloud_reachable = reachable
 
     def on_model_query(self, query: zenoh.Query) -> None:
-        query.reply(keys.edge_model(self.x), self._model_payload)
+        query.reply(keys.edge_model(self.intersection), self._model_payload)
 
     def on_threshold_query(self, query: zenoh.Query) -> None:
         if self._threshold_payload is not None:
-            query.reply(keys.edge_threshold(self.x), self._threshold_payload)
+            query.reply(keys.edge_threshold(self.intersection), self._threshold_payload)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
-        s, x = self.session, self.x
+        s, x = self.session, self.intersection
         handles = [
             s.declare_subscriber(keys.experience_all(x), self.on_experience),
             s.declare_subscriber(keys.experience_batch(x), self.on_experience_batch),
@@ -434,7 +434,7 @@ class EdgeTrainer:
         msg = self.signer.sign(LocalUpdate(
             run_id=r.run_id,
             round=r.round,
-            intersection=self.x,
+            intersection=self.intersection,
             weights=self._weights(),
             density=self.density,
             samples=len(self.store),
@@ -443,11 +443,11 @@ class EdgeTrainer:
             state_features=self._features,
         ))
         payload = self._last_update = encode(msg)
-        self.session.put(keys.cloud_update(self.x), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(keys.cloud_update(self.intersection), payload, congestion_control=zenoh.CongestionControl.BLOCK)
         record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
                   "train_steps_total": self.trainer.step, "bytes": len(payload)}
         self.updates_sent.append(record)
-        event(log, "update_sent", intersection=self.x, **record)
+        event(log, "update_sent", intersection=self.intersection, **record)
         self.last_round, self.round = r.round, None
         self.persist()
 
@@ -456,24 +456,24 @@ class EdgeTrainer:
         return weights_to_wire(self.trainer.arrays())
 
     def _model_message(self) -> bytes:
-        return encode(self.signer.sign(EdgeModel(intersection=self.x, version=self.version, global_version=self.global_version,
+        return encode(self.signer.sign(EdgeModel(intersection=self.intersection, version=self.version, global_version=self.global_version,
                                                  weights=self._weights(), state_features=self._features)))
 
     def publish_model(self) -> None:
         self.version += 1
         self._model_payload = self._model_message()
-        self.session.put(keys.edge_model(self.x), self._model_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(keys.edge_model(self.intersection), self._model_payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def publish_threshold(self) -> None:
         msg = Threshold(
-            intersection=self.x,
+            intersection=self.intersection,
             threshold=self.threshold,
             model_version=self.version,
             trained_sim_time=self.covered,
             train_steps=self.trainer.step,
         )
         self._threshold_payload = encode(msg)
-        self.session.put(keys.edge_threshold(self.x), self._threshold_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(keys.edge_threshold(self.intersection), self._threshold_payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def persist(self) -> None:
         self.store.set_meta_many({"train_steps": self.trainer.step, "covered_sim_time": self.covered,
@@ -483,7 +483,7 @@ class EdgeTrainer:
     def stats(self) -> dict:
         return {
             "role": keys.ROLE_ET,
-            "intersection": self.x,
+            "intersection": self.intersection,
             "density": self.density,
             "received": self.received,
             "bytes_received": self.bytes_received,

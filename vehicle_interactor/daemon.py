@@ -77,7 +77,7 @@ class UploadCounters:
 
 class VehicleInteractor:
     def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
-        self.cfg, self.session, self.x, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
+        self.cfg, self.session, self.intersection, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log, limits_from_config(cfg))
         self.signer = Signer.from_config(cfg)  # verifies only: a vehicle signs nothing
         self.bounds = Bounds.from_config(cfg)
@@ -113,7 +113,7 @@ class VehicleInteractor:
     # ------------------------------------------------------------------ inputs from the trainer and the cloud
     def on_model(self, payload) -> None:
         got = decode_model(self.rejects, payload, EdgeModel, "edge_model", self.shapes,
-                           lambda m, a: "wrong_intersection" if m.intersection != self.x
+                           lambda m, a: "wrong_intersection" if m.intersection != self.intersection
                            else self.signer.problem(m) or edge_model_problem(self.bounds, m, a))
         if got is None:
             return
@@ -180,7 +180,7 @@ class VehicleInteractor:
         msg = self.rejects.decode(payload, Threshold, "threshold")
         if msg is None:
             return
-        problem = "wrong_intersection" if msg.intersection != self.x else threshold_problem(self.bounds, msg)
+        problem = "wrong_intersection" if msg.intersection != self.intersection else threshold_problem(self.bounds, msg)
         with self._lock:
             # a trainer's steps stand for simulated time we sent it: never more than our clock
             if problem is None and self.resumed and msg.trained_sim_time > self.sim_clock + self.cfg.limits.clock_slack_s:
@@ -194,7 +194,7 @@ class VehicleInteractor:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
-        s, x = self.session, self.x
+        s, x = self.session, self.intersection
         subs = [
             s.declare_subscriber(keys.edge_model(x), lambda smp: self.on_model(smp.payload)),
             s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload)),
@@ -256,8 +256,8 @@ class VehicleInteractor:
 
     def publish_clock(self) -> None:
         totals = self.counters.totals()
-        msg = Clock(run_id=self.run_id, intersection=self.x, sim_time=self.sim_clock, generated=totals["generated"], uploaded=totals["uploaded"])
-        self.session.put(keys.edge_clock(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        msg = Clock(run_id=self.run_id, intersection=self.intersection, sim_time=self.sim_clock, generated=totals["generated"], uploaded=totals["uploaded"])
+        self.session.put(keys.edge_clock(self.intersection), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def wait_for_trainer(self) -> bool:
         """Flow control: hold until the trainer has announced itself, and while more than max_lead_s ahead
@@ -313,13 +313,13 @@ class VehicleInteractor:
         sent = [v for v, k in zip(vids, keep) if k]
         block = zenoh.CongestionControl.BLOCK
         if self.cfg.vehicle.batched:
-            payload = encode(ExperienceBatch(intersection=self.x, vehicle_ids=sent, records=records.tobytes()))
-            self.session.put(keys.experience_batch(self.x), payload, congestion_control=block)
+            payload = encode(ExperienceBatch(intersection=self.intersection, vehicle_ids=sent, records=records.tobytes()))
+            self.session.put(keys.experience_batch(self.intersection), payload, congestion_control=block)
             share = len(payload) // len(sent)
             for vid in sent:
                 self.counters.add(vid, generated=1, uploaded=1, bytes_sent=share)
             return
-        data, size, prefix = records.tobytes(), EXPERIENCE_RECORD.itemsize, keys.experience_prefix(self.x)
+        data, size, prefix = records.tobytes(), EXPERIENCE_RECORD.itemsize, keys.experience_prefix(self.intersection)
         for j, vid in enumerate(sent):  # vids are ours (e{episode}v{n}): the key needs no check per message
             self.session.put(f"{prefix}{vid}/experience", data[j * size:(j + 1) * size], congestion_control=block)
             self.counters.add(vid, generated=1, uploaded=1, bytes_sent=size)
@@ -328,7 +328,7 @@ class VehicleInteractor:
         m = world.metrics()[0]
         totals = self.counters.totals()
         msg = EdgeMetrics(
-            intersection=self.x,
+            intersection=self.intersection,
             episode=episode,
             sim_time=self.sim_clock,
             model_version=self.model_version,
@@ -336,7 +336,7 @@ class VehicleInteractor:
             **{k: m[k] for k in ("vehicles", "collided", "collision_ratio", "mean_velocity", "discomfort_sum", "discomfort_per_step", "waiting")},
             **totals,
         )
-        self.session.put(keys.edge_metrics(self.x), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(keys.edge_metrics(self.intersection), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
         record = msg.model_dump(exclude={"schema_version", "kind"})
         self.episodes_done.append(record)
         event(log, "episode_done", **record)
@@ -344,7 +344,7 @@ class VehicleInteractor:
     def stats(self) -> dict:
         return {
             "role": keys.ROLE_VI,
-            "intersection": self.x,
+            "intersection": self.intersection,
             "density": self.density,
             "sim_clock": self.sim_clock,
             "model_version": self.model_version,
