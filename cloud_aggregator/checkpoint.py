@@ -1,4 +1,4 @@
-"""Round checkpoints of the cloud aggregator, so it resumes after a restart (DESIGN.md §4).
+"""Round checkpoints of the cloud aggregator, so it resumes after a restart (docs/ARCHITECTURE.md, "Learning").
 
 One file per round, ``round-{r:05d}.ducf``: a msgpack map with a schema version and the global weights
 in the wire form of :func:`common.codec.weights_to_wire` (float32 bytes + checksum) — never pickle, so

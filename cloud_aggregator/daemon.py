@@ -2,7 +2,7 @@
 
 Round r: publish RoundStart(r, global weights) → collect LocalUpdates from the live edge trainers →
 when all have arrived, or at the deadline with a quorum, aggregate with the configured strategy and the
-server step (DESIGN.md §4) → checkpoint → publish the GlobalModel. An update for another round is
+server step (docs/ARCHITECTURE.md, "Learning") → checkpoint → publish the GlobalModel. An update for another round is
 not open: it is refused and counted. After a restart it resumes at the round after its last checkpoint.
 
 Rounds belong to one *run*: an id chosen at the aggregator's first start, kept in its checkpoint

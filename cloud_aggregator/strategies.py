@@ -1,12 +1,12 @@
 """Weighting strategies of the cloud aggregator, Flower-style classes over pure functions.
 
-A round's new global model is Eq. 6 read as a server step (DESIGN.md §4):
+A round's new global model is Eq. 6 read as a server step (docs/ARCHITECTURE.md, "Learning"):
 
     w_{r+1} = w_r + η·(Σₙ γₙ wₙ − w_r),   Σₙ γₙ = 1,
 
 and the strategies differ only in γₙ: ``density`` is the paper's density-aware γₙ = Dₙ/ΣD (Section
 III-A, Eq. 6), ``uniform`` the paper's same-proportion baseline, ``samples`` FedAvg's dₙ/d (Eqs. 4–5).
-Eq. 6 as printed multiplies γₙ by dₙ/d as well; DESIGN.md §4 takes γₙ alone, so density weighting is
+Eq. 6 as printed multiplies γₙ by dₙ/d as well; DUCF takes γₙ alone, so density weighting is
 not confounded with store sizes. η = 1 is plain weighted averaging; the authors' code uses η = 0.9.
 
 Weighted averages follow any one model as far as it strays, so a single faulty or hostile trainer can
@@ -149,7 +149,7 @@ def clip_updates(global_arrays: Arrays, arrays_list: Sequence[Arrays],
 
 
 def server_step(global_arrays: Arrays, target_arrays: Arrays, server_lr: float) -> dict[str, np.ndarray]:
-    """w_{r+1} = w_r + η·(target − w_r) (DESIGN.md §4); η = 1 returns the target exactly."""
+    """w_{r+1} = w_r + η·(target − w_r) (docs/ARCHITECTURE.md, "Learning"); η = 1 returns the target exactly."""
     if not (math.isfinite(server_lr) and server_lr > 0):
         raise ValueError(f"server_lr η must be positive and finite, got {server_lr}")
     _check_like(global_arrays, global_arrays, "global model")

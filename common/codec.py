@@ -165,7 +165,7 @@ def decode_experiences(data: bytes, features: str = "paper") -> np.ndarray:
 
 
 class RejectCounter:
-    """Decode-or-refuse for daemons: counts refusals per ``kind:reason``, logs the first of each (DESIGN.md §2).
+    """Decode-or-refuse for daemons: counts refusals per ``kind:reason``, logs the first of each (docs/ARCHITECTURE.md, "Wire").
 
     Reasons are fixed codes (the codec's :attr:`CodecError.reason`, :mod:`common.validation`'s, a
     daemon's own), never text a peer chose, so the counter stays small whatever arrives.

@@ -1,7 +1,7 @@
 """The one place DUCF's configuration lives.
 
 Every tier reads a :class:`DUCFConfig`: pydantic models carrying the paper's defaults (Table
-"Experimental Parameters", Table "Parameters for Neural Networks") plus the choices DESIGN.md and
+"Experimental Parameters", Table "Parameters for Neural Networks") plus the choices docs/ARCHITECTURE.md and
 docs/DESIGN-CHOICES.md make where the paper is silent. A config loads from a TOML file whose tables
 mirror the sections below (``[world]``, ``[rule]`` …) and takes dotted overrides from the command line
 (``--set rule.variant=paper``).
@@ -28,7 +28,7 @@ class _Section(BaseModel):
 
 
 class WorldParams(_Section):
-    """The intersection (DESIGN.md §3)."""
+    """The intersection (docs/ARCHITECTURE.md, "World")."""
 
     lane_length: float = Field(150.0, gt=0, description="entry distance to the centre (m)")
     conflict_offset: float = Field(5.0, gt=0, description="conflict points at ±offset from centre (m)")
@@ -175,7 +175,7 @@ class FederationParams(_Section):
     update_norm_bound: float | None = Field(
         None, gt=0, description="clip each local model's L2 distance to the global model to this before aggregating (None: off)"
     )
-    server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (DESIGN.md §4)")
+    server_lr: float = Field(0.9, gt=0, le=1, description="η of the server step (docs/ARCHITECTURE.md, 'Learning')")
     round_deadline_s: float = Field(60.0, gt=0)
     quorum: int = Field(1, ge=1, description="fewest updates a round may be aggregated from at its deadline")
     expected_trainers: int = Field(0, ge=0, description="trainers to wait for before round 0 (0: the quorum)")

@@ -1,4 +1,4 @@
-"""The one module that owns DUCF's Zenoh key expressions (DESIGN.md §2).
+"""The one module that owns DUCF's Zenoh key expressions (docs/ARCHITECTURE.md, "Wire").
 
 Every tier builds and parses keys here, so a renamed key changes in one place and a malformed id
 (one with ``/``, ``*`` or ``$`` that would widen or break a key expression) is refused at the edge.

@@ -1,4 +1,4 @@
-"""Pydantic schemas of every DUCF payload (DESIGN.md §2).
+"""Pydantic schemas of every DUCF payload (docs/ARCHITECTURE.md, "Wire").
 
 Each message carries ``schema_version`` and a ``kind`` literal so a receiver can dispatch and refuse
 what it does not understand before touching the fields. All floats must be finite: a NaN that got

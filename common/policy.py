@@ -1,4 +1,4 @@
-"""The one policy network (DESIGN.md §4; paper Table "Parameters for Neural Networks").
+"""The one policy network (docs/ARCHITECTURE.md, "Learning"; paper Table "Parameters for Neural Networks").
 
 ``Linear(24,h) → LayerNorm → ReLU → Linear(h,h) → LayerNorm → ReLU → Linear(h,1) → 3·tanh``: the
 output lies in the acceleration range [−3, 3] m/s² by construction. This module is numpy only: the

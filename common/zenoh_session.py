@@ -1,4 +1,4 @@
-"""Zenoh sessions built from :class:`common.config.ZenohParams`, with DESIGN.md §6 applied once.
+"""Zenoh sessions built from :class:`common.config.ZenohParams`, with docs/ARCHITECTURE.md, "Zenoh", applied once.
 
 Every session gets: explicit endpoints (no multicast scouting, so nothing leaves loopback unless a
 config says so), shared memory off unless asked for (it leaked segment files and wore out a Python

@@ -1,4 +1,4 @@
-"""The edge trainer's experience database (DESIGN.md §1: it survives a restart).
+"""The edge trainer's experience database (docs/ARCHITECTURE.md, "Tiers": it survives a restart).
 
 Every accepted experience is a row of one SQLite file in WAL mode, written one transaction per
 :meth:`ExperienceStore.add`, so a process that dies mid-run leaves a file that opens again with every

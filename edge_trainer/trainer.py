@@ -26,7 +26,7 @@ def eq13_threshold(losses: np.ndarray, discard_factor: float) -> float | None:
     """Eq. 13 (``eq:th_cal``): Th = sort(losses)[⌊p·B⌋], the ⌊p·B⌋-th smallest loss (0-based) of a batch.
 
     Vehicles upload an experience only when its loss exceeds Th, so about a fraction p of them is
-    discarded. With p = 0 there is no threshold (None): everything is uploaded (DESIGN.md §1).
+    discarded. With p = 0 there is no threshold (None): everything is uploaded (docs/ARCHITECTURE.md, "Tiers").
     """
     if not 0.0 <= discard_factor < 1.0:
         raise ValueError(f"discard_factor p must lie in [0, 1), got {discard_factor}")

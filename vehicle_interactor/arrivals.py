@@ -1,4 +1,4 @@
-"""Poisson arrivals per lane with a headway floor (paper Eq. 2, DESIGN.md §3).
+"""Poisson arrivals per lane with a headway floor (paper Eq. 2, docs/ARCHITECTURE.md, "World").
 
 Headways are max(Exp(λ), floor) with λ = density/3600 per second: the authors' generator, whose
 1 s floor turns 2100 nominal into ≈1840 effective veh/lane/hour. Each intersection draws from its own

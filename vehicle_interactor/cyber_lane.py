@@ -1,4 +1,4 @@
-"""Cyber-lane projection and the d = 24 neighbour state (paper Section III-C, DESIGN.md §3).
+"""Cyber-lane projection and the d = 24 neighbour state (paper Section III-C, docs/ARCHITECTURE.md, "World").
 
 For an ego vehicle on lane i, every vehicle on i and on the two lanes crossing i is placed on i's
 *cyber lane*: a crossing vehicle keeps its signed distance to the conflict point it shares with ego.
@@ -145,7 +145,7 @@ def reservation_features(plan_time: np.ndarray, position: np.ndarray, now: float
     conflict point and R = plan_time − now; zeros once the slot is passed or with none (the paper rule).
 
     The `default` expert tracks exactly this slot; the paper's state cannot see it, so a network imitating
-    the expert from the paper's state must guess who goes first at a conflict (shared/notes)."""
+    the expert from the paper's state must guess who goes first at a conflict (README, "The learned policy": `python -m experiments.policy_probe`)."""
     distance = position - offset
     remaining = plan_time - now
     holds = np.isfinite(remaining) & (distance > 0) & (remaining > 0)

@@ -1,4 +1,4 @@
-"""The four-approach, straight-only intersection (DESIGN.md §3), as constant tables.
+"""The four-approach, straight-only intersection (docs/ARCHITECTURE.md, "World"), as constant tables.
 
 Lanes (right-hand traffic, one lane per approach): 0 = N→S, 1 = S→N, 2 = E→W, 3 = W→E.
 A vehicle's `position` is its signed distance to the centre along its path: 150 at entry,

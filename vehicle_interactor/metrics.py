@@ -1,4 +1,4 @@
-"""Section V-B metrics per intersection: safety, efficiency, discomfort (DESIGN.md §3).
+"""Section V-B metrics per intersection: safety, efficiency, discomfort (docs/ARCHITECTURE.md, "World").
 
 A :class:`Tally` holds running sums per intersection, updated by pure functions as vehicles enter,
 collide and leave; :func:`summarize` turns it into the reported figures. Definitions:

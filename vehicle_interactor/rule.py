@@ -1,6 +1,6 @@
 """The collision-avoidance rule, the expert that imitation learning copies (paper Section III-C).
 
-Two variants (DESIGN.md §3, docs/DESIGN-CHOICES.md):
+Two variants (docs/ARCHITECTURE.md, "World"; docs/DESIGN-CHOICES.md, "The rule"):
 
 * ``paper`` — the safety value of Eqs. 8–11 from the nearest cyber-lane vehicle, turned into an
   acceleration by Eq. 12, with the authors' same-lane override near the entry. Kept literal, for
@@ -69,7 +69,7 @@ def paper_action(
     """The paper rule's action per ego from its cyber-lane neighbours `fb` and the distances to its
     own lane's nearest vehicles ahead and behind (the override's)."""
     action = safety_value(fb, velocity, rule) / rule.eta
-    # Eq. 12 as DESIGN.md §3 reads it: made positive when the nearest vehicle is behind ego.
+    # Eq. 12 as docs/ARCHITECTURE.md, "World", reads it: made positive when the nearest vehicle is behind ego.
     action = np.where(fb.d_back < fb.d_front, np.abs(action), action)
     if rule.entry_override:
         threshold = (world.v_max - world.v_min) ** 2 / (4 * world.a_max) + 2.2

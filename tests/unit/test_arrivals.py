@@ -25,7 +25,7 @@ def test_headway_floor_gives_the_effective_rate(density):
     rate, ts, bs, ls = count_arrivals(density, 1.0, hours=5)
     expected = effective_rate(density, 1.0)
     assert abs(rate - expected) / expected < 0.02
-    assert abs(effective_rate(2100, 1.0) - 1840) < 1  # DESIGN.md §3: 2100 nominal ≈ 1840 effective
+    assert abs(effective_rate(2100, 1.0) - 1840) < 1  # docs/ARCHITECTURE.md, "World": 2100 nominal ≈ 1840 effective
     for b in range(4):  # no two arrivals on one lane closer than the floor
         for lane in range(4):
             t = np.sort(ts[(bs == b) & (ls == lane)])

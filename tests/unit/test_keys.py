@@ -1,4 +1,4 @@
-"""Key expressions: the DESIGN.md §2 layout, parse round trips, refusal of ids that would break a key."""
+"""Key expressions: the docs/ARCHITECTURE.md "Wire" layout, parse round trips, refusal of ids that would break a key."""
 
 from __future__ import annotations
 

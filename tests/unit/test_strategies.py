@@ -1,4 +1,4 @@
-"""Weighting strategies and the server step (DESIGN.md §4, paper Eq. 6)."""
+"""Weighting strategies and the server step (docs/ARCHITECTURE.md, "Learning"; paper Eq. 6)."""
 
 from __future__ import annotations
 
