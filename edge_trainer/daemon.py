@@ -205,7 +205,7 @@ class EdgeTrainer:
             problem = "other_run"
         with self._lock:
             if problem is None and not looked_up and not (
-                    self.last_round <= msg.round <= self.last_round + self.cfg.limits.max_round_step):
+                    self.last_round <= msg.round <= self.newest_round() + self.cfg.limits.max_round_step):
                 problem = "round_out_of_step"
             if problem is None:
                 if msg.run_id != self.run_id:  # joining a run: its rounds count from scratch
@@ -247,7 +247,7 @@ class EdgeTrainer:
                 if self.run_id is None:
                     return  # not in any run yet (just started): nothing to refuse
                 problem = "other_run"
-            elif not msg.round <= self.last_round + self.cfg.limits.max_round_step:
+            elif not msg.round <= self.newest_round() + self.cfg.limits.max_round_step:
                 problem = "round_out_of_step"
             if problem is None and msg.version < self.global_version:
                 problem = "older_version"  # a replay: the aggregator's versions only grow within a run
@@ -257,6 +257,12 @@ class EdgeTrainer:
                 self.pending_global = (msg, arrays)
         if problem is not None:
             self.rejects.refuse("global_model", problem, f"round={msg.round} version={msg.version}")
+
+    def newest_round(self) -> int:
+        """The newest round we finished, train or are about to: a round joined by lookup (after a cut, say)
+        counts before it is finished, so the rounds pushed after it are in step."""
+        return max(self.last_round, -1 if self.round is None else self.round.round,
+                   -1 if self.pending_round is None else self.pending_round.round)
 
     def maybe_adopt_global(self) -> None:
         with self._lock:

@@ -116,3 +116,16 @@ def test_back_from_a_cut_a_newer_open_round_is_joined_not_answered_with_the_old_
     et.on_aggregator_alive(Alive(True))
     et.on_round(round_start(6), looked_up=True)
     assert updates_put(session) == [] and et.pending_round.round == 6
+
+
+def test_rounds_pushed_after_a_round_joined_by_lookup_are_in_step(tmp_path):
+    """Back from a long cut: the trainer last finished round 1, joins the open round 9 by lookup, and the
+    aggregator pushes round 10 before round 9 is done here: 10 is in step with 9, not refused against 1."""
+    et, _ = trainer(tmp_path)
+    et.last_round = 1
+    et.on_round(round_start(9), looked_up=True)
+    et.maybe_start_round()
+    et.on_round(round_start(10))
+    assert et.rejects.snapshot() == {} and et.pending_round.round == 10
+    et.on_round(round_start(30))
+    assert et.rejects.snapshot() == {"round_start:round_out_of_step": 1}
