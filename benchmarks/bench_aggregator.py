@@ -1,6 +1,6 @@
 """How the cloud aggregator's cost grows with the number of edge trainers N.
 
-    python benchmarks/bench_aggregator.py [--sizes 4,16,64,256,1024] [--rounds 5] [--strategy density]
+    python benchmarks/bench_aggregator.py [--sizes 4,16,64,256,1024] [--rounds 5] [--strategy density] [--quick]
 
 For each N, in one run on this machine:
 1. a real aggregator process (``python -m deploy.cli aggregator``, quorum = expected trainers = N) over an
@@ -20,6 +20,9 @@ For each N, in one run on this machine:
 2. The aggregator logs no pure aggregation time, so ``make_strategy(s).aggregate_fit`` is timed here, in
    process, on N synthetic models of the policy's real shapes for s = density, median, trimmed_mean,
    beside the N update norms the daemon computes for its log every round (median of ``--repeats``).
+
+``--quick`` (N = 4 and 16, 2 rounds, 2 repeats) is a smoke run that tests/integration/test_benchmarks_quick.py
+runs, not a measurement.
 """
 
 from __future__ import annotations
@@ -194,7 +197,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="repeats of each in-process aggregate_fit timing")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for any one round")
     parser.add_argument("--out", type=Path, help="also write the results here as JSON")
+    parser.add_argument("--quick", action="store_true", help="N = 4 and 16, 2 rounds, 2 repeats: a smoke run, not a measurement")
     args = parser.parse_args()
+    if args.quick:
+        args.sizes, args.rounds, args.repeats = "4,16", 2, 2
     sizes = [int(s) for s in args.sizes.split(",")]
 
     print(machine())

@@ -1,6 +1,6 @@
 """The largest fleet one vehicle interactor and one edge trainer sustain in real time, nothing lost.
 
-    python benchmarks/bench_fleet.py [--fleets 250,500,1000,2000,4000] [--seconds 10]
+    python benchmarks/bench_fleet.py [--fleets 250,500,1000,2000,4000] [--seconds 10] [--quick]
 
 For each fleet size N: this process runs the vehicle interactor's own upload path
 (``VehicleInteractor.upload``: records, per-vehicle keys, counters) for N vehicles every 0.1 s of wall
@@ -8,7 +8,8 @@ clock (10 Hz, real time), each vehicle on its own key, through an embedded route
 real ``ducf trainer`` process (its stats file says what it received and stored). States are real ones
 from the world at 2100 veh/lane/h, so the trainer's validation passes them. A fleet is *sustained*
 when the publisher never fell a whole tick (0.1 s) behind its 10 Hz schedule and the trainer stored
-every uploaded experience.
+every uploaded experience. ``--quick`` (one fleet of 250 for 2 s) is a smoke run that
+tests/integration/test_benchmarks_quick.py runs, not a measurement.
 """
 
 from __future__ import annotations
@@ -98,7 +99,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fleets", default="250,500,1000,2000,4000")
     parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--quick", action="store_true", help="one fleet of 250 for 2 s: a smoke run, not a measurement")
     args = parser.parse_args()
+    if args.quick:
+        args.fleets, args.seconds = "250", 2.0
     rows = [run_fleet(int(n), args.seconds) for n in args.fleets.split(",")]
     print(f"{'vehicles':>9} {'msg/s':>8} {'uploaded':>9} {'stored':>9} {'lost':>6} {'max behind (s)':>15} {'sustained':>10}")
     for r in rows:

@@ -1,6 +1,6 @@
 """How a whole federation's cost grows with the number of intersections: time, messages and memory.
 
-    python benchmarks/bench_scale.py [--counts 1,2,4,8,16] [--rounds 3] [--out scale.json]
+    python benchmarks/bench_scale.py [--counts 1,2,4,8,16] [--rounds 3] [--out scale.json] [--quick]
 
 For each count C, one ``ducf up`` (deploy.launcher.run_up: an embedded router, the aggregator, C edge
 trainers and C vehicle interactors as separate processes) over intersections x0 … x{C-1} at densities
@@ -18,6 +18,8 @@ cycling 300/900/1500/2100 veh/lane/h, ``--rounds`` rounds, no final evaluation. 
 
 Then whether the issue's goals hold: C = 16 completes all rounds within 8 GB in total, and no vehicle
 interactor and no aggregator passes 150 MB. ``--out FILE`` also writes every figure as JSON.
+``--quick`` (one intersection, one short round: 60 local steps) is a smoke run that
+tests/integration/test_benchmarks_quick.py runs, not a measurement.
 """
 
 from __future__ import annotations
@@ -139,7 +141,12 @@ def main() -> None:
     parser.add_argument("--interval", type=float, default=0.25, help="seconds between memory samples")
     parser.add_argument("--out", type=Path, help="also write the results here as JSON")
     parser.add_argument("--keep", type=Path, help="keep each run's directory (logs, stats, summary.json) under here")
+    parser.add_argument("--quick", action="store_true", help="one intersection, one round of 60 local steps: a smoke run, "
+                        "not a measurement")
     args = parser.parse_args()
+    if args.quick:
+        args.counts, args.rounds = "1", 1
+        args.sets = ["federation.local_steps=60", "learning.steps_per_sim_second=10", *args.sets]
     counts = [int(c) for c in args.counts.split(",")]
     setup_logging(level="WARNING")  # the launcher's warnings (a tier restarted or killed) with their fields
 

@@ -15,6 +15,7 @@ building DUCF's World and SUMO's network are not.
     python benchmarks/bench_step.py --sumo-only             # while DUCF's world is unavailable
     python benchmarks/bench_step.py --profile               # where DUCF's time goes, 16 × 2100
     python benchmarks/bench_step.py --engine numpy          # DUCF's numpy reference step instead
+    python benchmarks/bench_step.py --quick                 # a smoke run (tests/integration/test_benchmarks_quick.py)
 
 Caveat for readers of the numbers: DUCF's step runs its conflict-resolving rule for every vehicle;
 SUMO runs an ``unregulated`` junction (no right-of-way work at all, see sumo_scenario.py), so the
@@ -170,7 +171,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     side.add_argument("--ducf-only", action="store_true", help="skip SUMO")
     p.add_argument("--profile", action="store_true", help="profile DUCF at 16 × 2100 veh/h and exit")
     p.add_argument("--engine", choices=("compiled", "numpy"), default="compiled", help="DUCF's world engine (default compiled)")
-    return p.parse_args(argv)
+    p.add_argument("--quick", action="store_true", help="2100 veh/h, batch 1, 5 s, one repeat: a smoke run, not a measurement")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.densities, args.batches, args.duration, args.repeats = "2100", "1", 5.0, 1
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
