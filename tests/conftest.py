@@ -1,5 +1,5 @@
 """Test-wide settings: hypothesis without per-example deadlines (CI machines are shared and noisy), and
-the world's compiled kernels built before any test starts daemons."""
+the world's compiled kernels built once for the tests that start processes on the compiled engine."""
 
 import pytest
 from hypothesis import settings
@@ -8,13 +8,17 @@ settings.register_profile("ducf", deadline=None, print_blob=True)
 settings.load_profile("ducf")
 
 
-def pytest_sessionstart(session):
-    """Compile vehicle_interactor/kernels.py once (numba caches it on disk, ~5 s the first time), so
-    that vehicle interactors started by the integration tests load it instead of all compiling at once."""
+@pytest.fixture(scope="session")
+def compiled_kernels():
+    """Compile vehicle_interactor/kernels.py once (numba caches it on disk, ~5 s the first time), so that
+    the vehicle interactors a test starts with ``vehicle.engine=compiled`` load the cache instead of all
+    compiling it at once. A session fixture rather than a session hook: only the tests that start such
+    processes ask for it (``pytest.mark.usefixtures("compiled_kernels")``), so a run of unit tests that
+    never builds a compiled World does not pay for numba; one that does compiles in its own process."""
     from common.config import load_config
     from vehicle_interactor.world import World
 
-    World(load_config(), [2100.0]).run(3.0)
+    World(load_config(), [2100.0], engine="compiled").run(3.0)
 
 
 @pytest.hookimpl(hookwrapper=True)

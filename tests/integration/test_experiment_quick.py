@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.integration
+# about 10 minutes: every part trains over real processes, the vehicle interactors on the compiled engine
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.usefixtures("compiled_kernels")]
 ROOT = Path(__file__).resolve().parents[2]
 FIGURES = {"rule": ["rule.png"], "il": ["il_perf.png", "il_training.png"], "rl": ["rl_perf.png", "rl_training.png"],
            "fl": ["fl_perf.png"], "selection": ["save_loss.png", "save_ratio.png"]}
