@@ -145,7 +145,7 @@ class SumoSim:
     def __init__(self, world: WorldParams, n_junctions: int, junction_type: str, seed: int, insertion_checks: bool = True):
         import libsumo
 
-        self.sim, self.world, self.n = libsumo, world, n_junctions
+        self.sim, self.world_params, self.n = libsumo, world, n_junctions
         self.spec = network_spec(world, junction_type, n_junctions)
         self.centres = np.array([copy_centre(j, n_junctions, self.spec.copy_spacing) for j in range(n_junctions)])
         self._dir = Path(tempfile.mkdtemp(prefix="ducf_sumo_"))
@@ -179,7 +179,7 @@ class SumoSim:
 
     def add(self, sid: str, j: int, lane: int, position: float, speed: float, controlled: bool) -> None:
         """Insert a vehicle at DUCF `position` on (copy j, lane); it appears there after the next step."""
-        pos = float(lane_position(position, self.spec.approach_length, self.world.vehicle_length))
+        pos = float(lane_position(position, self.spec.approach_length, self.world_params.vehicle_length))
         self.sim.vehicle.add(sid, route_id(j, lane), typeID="ducf", depart="now", departLane="0",
                              departPos=repr(pos), departSpeed=repr(float(speed)))  # every digit: SUMO parses doubles
         if controlled:
@@ -209,7 +209,7 @@ class SumoSim:
             raise RuntimeError(f"vehicles {missing} are not in SUMO's network")
         speed = np.array([v.getSpeed(s) for s in sids], dtype=float)
         c = self.centres[j]
-        return positions_from_front(lane, xy[:, 0], xy[:, 1], c[:, 0], c[:, 1], self.world.vehicle_length), speed
+        return positions_from_front(lane, xy[:, 0], xy[:, 1], c[:, 0], c[:, 1], self.world_params.vehicle_length), speed
 
     def present(self) -> set[str]:
         return set(self.sim.vehicle.getIDList())
@@ -233,7 +233,7 @@ class _SumoBookkeeping:
         """Read SUMO's positions and speeds of the vehicles in slots `at` into the fleet, with the effective
         acceleration (Δv/T) and the jerk tally computed as the world computes them; `command` (None: the
         acceleration itself) becomes last_action. Returns SUMO's positions."""
-        w = self.world
+        w = self.world_params
         sids = [sumo_id(b, v) for b, v in zip(at[0], fleet.vehicle_id[at])]
         position, speed = self.sim.read(sids, at[0], at[1])
         acceleration = (speed - fleet.velocity[at]) / w.dt
@@ -254,13 +254,13 @@ class _SumoBookkeeping:
         if self._step_hits:
             ids = np.array([s in self._step_hits for s in sids], dtype=bool)
             hit[tuple(a[ids] for a in at)] = True
-        check = colliding(fleet, self.world)[at]
+        check = colliding(fleet, self.world_params)[at]
         self.ducf_check_ids.update(s for s, c in zip(sids, check) if c)
         return hit
 
     def _collide_and_exit(self, fleet: Fleet, now: float) -> None:
         """World's collisions and exits; the vehicles that leave control then go to SUMO's car following."""
-        exiting = fleet.active & (fleet.position < self.world.exit_position)
+        exiting = fleet.active & (fleet.position < self.world_params.exit_position)
         leaving = [sumo_id(b, v) for b, v in zip(np.nonzero(exiting)[0], fleet.vehicle_id[exiting])]
         World._collide_and_exit(self, fleet, now)
         for sid in leaving:
@@ -301,7 +301,7 @@ class SumoWorld(_SumoBookkeeping, World):
                  capacity: int = 16, record_trajectory: bool = False, sumo_seed: int = 0):
         World.__init__(self, config, densities, seed=seed, capacity=capacity, record_trajectory=record_trajectory,
                        engine="numpy")
-        self.sim = SumoSim(self.world, self.batch, CONTROLLED_JUNCTION, sumo_seed, insertion_checks=False)
+        self.sim = SumoSim(self.world_params, self.batch, CONTROLLED_JUNCTION, sumo_seed, insertion_checks=False)
         self.in_sumo: set[str] = set()
         self._step_hits: set[str] = set()
         self.ducf_check_ids: set[str] = set()
@@ -317,7 +317,7 @@ class SumoWorld(_SumoBookkeeping, World):
         """Eq. 1's step, executed by SUMO: the speed Eq. 1 gives each controlled vehicle (its action clipped to
         [a_min, a_max], the speed to [v_min, v_max]) is set for the step; a vehicle that entered this step is
         inserted where Eq. 1 puts it after the step. Then SUMO steps and the fleet reads SUMO's state."""
-        w, active = self.world, fleet.active
+        w, active = self.world_params, fleet.active
         action = np.zeros(active.shape)
         action[active] = executed
         position, velocity, _, command = kinematics(fleet.position, fleet.velocity, action, w)
@@ -353,7 +353,7 @@ class JunctionWorld(_SumoBookkeeping, World):
         World.__init__(self, config, densities, seed=seed, capacity=capacity, record_trajectory=record_trajectory,
                        engine="numpy")
         self.junction_type = junction_type
-        self.sim = SumoSim(self.world, self.batch, junction_type, sumo_seed)
+        self.sim = SumoSim(self.world_params, self.batch, junction_type, sumo_seed)
         self._step_hits: set[str] = set()
         self.ducf_check_ids: set[str] = set()
         self.position_error = np.zeros(self.batch)
@@ -361,7 +361,7 @@ class JunctionWorld(_SumoBookkeeping, World):
 
     def step(self, mode: str = "rule", model=None, want_experience: bool = False, model_share: float = 1.0):
         """One step of SUMO's own control; `mode` and `model` are ignored (there is no DUCF policy)."""
-        w, now = self.world, self.time
+        w, now = self.world_params, self.time
         bs, ls, ts = self.arrivals.due(now)
         for b, lane, t in zip(bs, ls, ts):
             vid = int(self.next_id[b])
