@@ -23,6 +23,7 @@
 # - Nothing is published: swarm publishes on every address of every node. Reach the federation from a
 #   container on the attachable cloud network, e.g.
 #   docker run --rm --network ducf_cloud ducf-lean:local ducf status --connect tcp/zenohd:7447
+# - Names: every service is endpoint_mode dnsrr (see x-restart below).
 # - Restarts: deploy.restart_policy (docker-compose.yml's `restart: unless-stopped`); depends_on does
 #   not exist in swarm: every daemon waits for its router and retries.
 version: "3.8"
@@ -54,8 +55,12 @@ x-router: &router
     retries: 3
     start_period: 5s
 
+# endpoint_mode dnsrr: a service's name resolves to its task's address. Swarm's default (a virtual IP
+# balanced by the kernel's IPVS) is of no use to one-replica services and does not work where the
+# kernel has no IPVS (these machines: a connection to a VIP gets "no route to host").
 x-restart: &restart
   restart_policy: {condition: any, delay: 2s}
+  endpoint_mode: dnsrr
 
 services:
   # ---- the cloud node
