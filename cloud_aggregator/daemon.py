@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys
+from common import keys, metrics
 from common.codec import RejectCounter, encode, weights_to_wire
 from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
@@ -211,6 +211,7 @@ class CloudAggregator:
                   "update_norms": {x: round(n, 4) for x, n in norms.items()}, "clipped": list(self.strategy.last_clipped),
                   "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
         self.history.append(record)
+        metrics.observe_round(record["seconds"])
         event(log, "round_aggregated", **record)
         return True
 

@@ -26,6 +26,7 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
+from common import metrics
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, MESSAGE_TYPES, SCHEMA_VERSION,
                              WireTensor, WireWeights, weights_checksum)
 
@@ -180,6 +181,7 @@ class RejectCounter:
     def refuse(self, kind: str, reason: str, detail: object = "") -> None:
         """Count one refused ``kind`` message for ``reason``; the first of each pair is logged with ``detail``."""
         label = f"{kind}:{reason}"
+        metrics.refused(kind, reason)
         with self._lock:
             self.counts[label] += 1
             first = self.counts[label] == 1
@@ -193,6 +195,7 @@ class RejectCounter:
 
         ``payload`` may be a zenoh.ZBytes: its length is checked against the kind's limit before it is copied."""
         limit = limit_for(self.limits, expected if isinstance(expected, tuple) else (expected,))
+        metrics.received(kind)
         try:
             return decode(payload, expected, max_bytes=max_bytes, limit=limit)
         except CodecError as exc:

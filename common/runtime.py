@@ -60,6 +60,9 @@ LogJsonOpt = Annotated[bool, typer.Option("--log-json", help="one JSON object pe
 StatsOpt = Annotated[Optional[Path], typer.Option(help="write the daemon's counters here (JSON) at exit")]
 ConnectTimeoutOpt = Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING …")]
+MetricsPortOpt = Annotated[Optional[int], typer.Option(
+    "--metrics-port", min=1, max=65535, help="serve Prometheus metrics on http://HOST:PORT/metrics (default: off)")]
+MetricsHostOpt = Annotated[str, typer.Option("--metrics-host", help="the address /metrics listens on (0.0.0.0 in a container)")]
 
 
 class _JsonFormatter(logging.Formatter):
@@ -256,7 +259,10 @@ def open_with_retry(cfg: DUCFConfig, stop: StopFlag, timeout_s: float | None, lo
 
 
 def serve_stats(session, daemon):
-    """Answer gets on ``ducf/stats/{role}/{id}`` with the daemon's counters as JSON (``ducf status`` reads them)."""
+    """Answer gets on ``ducf/stats/{role}/{id}`` with the daemon's counters as JSON (``ducf status`` reads them).
+
+    A selector ``?fields=a,b`` gets only those top-level keys: a viewer that polls every few seconds
+    (`ducf dashboard`) then does not pull a vehicle's per-vehicle table (up to 10,000 rows) each time."""
     from common import keys
 
     first = daemon.stats()
@@ -264,15 +270,22 @@ def serve_stats(session, daemon):
 
     def reply(query) -> None:
         try:
-            query.reply(key, json.dumps(daemon.stats(), default=str).encode())
+            stats = daemon.stats()
+            fields = query.parameters.get("fields")
+            if fields:
+                wanted = set(fields.split(","))
+                stats = {k: v for k, v in stats.items() if k in wanted}
+            query.reply(key, json.dumps(stats, default=str).encode())
         except Exception as exc:  # a callback must not raise into Zenoh; the stats are best effort
             logging.getLogger("ducf").debug("stats query failed: %s", exc)
 
     return session.declare_queryable(key, reply)
 
 
-def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None) -> None:
-    """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats.
+def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None,
+               metrics_at: tuple[str, int] | None = None) -> None:
+    """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats; with
+    ``metrics_at`` (host, port) it serves Prometheus metrics there while it runs (common/metrics.py).
 
     Exit codes: :data:`EXIT_CODES` (0 done or stopped by a signal, 2 bad config, 3 no router in time,
     4 no quorum, 1 a bug); an exception's code is :func:`exit_code_of`.
@@ -296,6 +309,13 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         stop.on_forced_exit = lambda: write_json(stats, final_stats(daemon))
         stats_queryable = serve_stats(session, daemon)
         health = start_health_writer(daemon.stats)
+        if metrics_at is not None:
+            from common import metrics
+
+            try:
+                metrics.start(metrics_at[1], metrics_at[0], daemon.stats)
+            except OSError as exc:  # a taken port is a bad option, like any other
+                raise ValueError(f"--metrics-port {metrics_at[1]} on {metrics_at[0]}: {exc.strerror or exc}") from None
         daemon.run()
     except typer.Exit:
         raise
@@ -313,6 +333,10 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
         stop.on_forced_exit = None
         if health is not None:
             health.close()
+        if metrics_at is not None:
+            from common import metrics
+
+            metrics.stop()
         if stats_queryable is not None:
             stats_queryable.undeclare()
         if daemon is not None:
@@ -340,16 +364,18 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
-def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_json, log_level, check=None) -> None:
+def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_json, log_level, check=None,
+          metrics_at: tuple[str, int] | None = None) -> None:
     """A daemon command's whole body: logging, config, validation, then `run_daemon`.
 
-    `build(cfg, session, stop)` makes the daemon; `check()` validates command-line values (exit 2).
+    `build(cfg, session, stop)` makes the daemon; `check()` validates command-line values (exit 2);
+    `metrics_at` is (host, port) of its `/metrics`, or None (the default: no metrics served).
     """
     setup_logging(log_json, log_level)
     cfg = daemon_config(config, set_, connect)
     if check is not None:
         check()
-    run_daemon(name, cfg, lambda s, stop: build(cfg, s, stop), stats, connect_timeout)
+    run_daemon(name, cfg, lambda s, stop: build(cfg, s, stop), stats, connect_timeout, metrics_at)
 
 
 IntersectionOpt = Annotated[str, typer.Option(help="intersection id, e.g. A")]
@@ -376,12 +402,15 @@ def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool
         connect_timeout: ConnectTimeoutOpt = None,
         log_json: LogJsonOpt = False,
         log_level: LogLevelOpt = "INFO",
+        metrics_port: MetricsPortOpt = None,
+        metrics_host: MetricsHostOpt = "127.0.0.1",
     ) -> None:
         if model is not None:
             set_ = [*(set_ or []), f"{model_key}={json.dumps(str(model))}"]
         serve(name, lambda cfg, s, stop: build(cfg, s, stop, intersection, density), config, set_, connect, stats,
               connect_timeout, log_json, log_level,
-              check=lambda: check_intersection(intersection, density, allow_zero=allow_zero_density))
+              check=lambda: check_intersection(intersection, density, allow_zero=allow_zero_density),
+              metrics_at=None if metrics_port is None else (metrics_host, metrics_port))
 
     command.__name__ = name
     command.__doc__ = summary

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common import keys
+from common import keys, metrics
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.config import STRATEGY_NAMES, DUCFConfig
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
@@ -127,6 +127,7 @@ class EdgeTrainer:
 
         The hot path: a key prefix test, one id check and a byte-level form check, no numpy per message.
         """
+        metrics.received("experience")
         key = str(sample.key_expr)
         vid = key[len(self._experience_prefix):-len(_EXPERIENCE_LEAF)]
         if not (key.startswith(self._experience_prefix) and key.endswith(_EXPERIENCE_LEAF) and keys.is_id(vid)):
@@ -494,6 +495,8 @@ class EdgeTrainer:
             "received": self.received,
             "bytes_received": self.bytes_received,
             "stored": self.stored_at_exit,
+            "store_rows": len(self.store),  # now (`stored` is the count at exit)
+            "store_bytes": self.store.disk_bytes(),
             "train_steps": self.trainer.step,
             "forfeited_steps": self.forfeited_steps,
             "model_version": self.version,

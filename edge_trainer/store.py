@@ -263,6 +263,16 @@ class ExperienceStore:
     def __len__(self) -> int:
         return self._n
 
+    def disk_bytes(self) -> int:
+        """Bytes of the store's SQLite files (database, write-ahead log, shared memory) on disk now."""
+        total = 0
+        for suffix in ("", "-wal", "-shm"):
+            try:
+                total += (self.path.parent / (self.path.name + suffix)).stat().st_size
+            except OSError:
+                pass
+        return total
+
     @property
     def states(self) -> np.ndarray:
         """A copy of the stored states, oldest first, shape (n, 24)."""
