@@ -164,6 +164,8 @@ class VehicleParams(_Section):
     seed: int = 1
     model_file: str | None = Field(None, description="drive this model file (`ducf vehicle --model`) until a newer model arrives")
     learn: bool = Field(True, description="upload experience and pace on the trainer; false: only drive (a deployment)")
+    snapshot_hz: float = Field(4.0, ge=0, le=50, description="snapshots of the vehicles per wall-clock second while a "
+                               "viewer (`ducf dashboard`) subscribes; none while nobody does; 0: never")
 
 
 class FederationParams(_Section):

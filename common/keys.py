@@ -17,8 +17,8 @@ _EXPERIENCE_RE = re.compile(f"{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience")
 _CLOUD_UPDATE_RE = re.compile(f"{PREFIX}/cloud/update/({_ID})")
 _ALIVE_RE = re.compile(f"{PREFIX}/alive/({_ID})/({_ID})")
 #: the leaf of every key under ``ducf/edge/<x>/`` (an experience key has its vehicle in between)
-EDGE_LEAVES = ("experience", "experience_batch", "clock", "model", "threshold", "metrics")
-_EDGE_RE = re.compile(f"{PREFIX}/edge/({_ID})/(?:vehicle/{_ID}/(experience)|(experience_batch|clock|model|threshold|metrics))")
+EDGE_LEAVES = ("experience", "experience_batch", "clock", "model", "threshold", "metrics", "snapshot")
+_EDGE_RE = re.compile(f"{PREFIX}/edge/({_ID})/(?:vehicle/{_ID}/(experience)|(experience_batch|clock|model|threshold|metrics|snapshot))")
 
 ROLE_VI = "vehicle"
 ROLE_ET = "trainer"
@@ -87,6 +87,15 @@ def edge_metrics(x: str) -> str:
 
 def edge_metrics_all() -> str:
     return f"{PREFIX}/edge/*/metrics"
+
+
+def edge_snapshot(x: str) -> str:
+    """VI → monitor: the low-rate picture of ``x``'s vehicles, published only while a subscriber matches."""
+    return _edge(x, "snapshot")
+
+
+def edge_snapshot_all() -> str:
+    return f"{PREFIX}/edge/*/snapshot"
 
 
 def cloud_update(x: str) -> str:

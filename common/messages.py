@@ -225,8 +225,51 @@ class GlobalModel(_Wire):
     signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
-Message = ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel
+# A snapshot's vehicles travel as fixed records too: 15 bytes a vehicle instead of a msgpack map each.
+SNAPSHOT_VEHICLE = np.dtype([
+    ("vehicle_id", "<u4"), ("lane", "u1"), ("driver", "u1"), ("collided", "u1"), ("position", "<f4"), ("velocity", "<f4"),
+])
+SNAPSHOT_DRIVERS = ("rule", "model", "fallback")  # `driver` codes: who chose the vehicle's action in the last step
+SNAPSHOT_MAX_VEHICLES = 512  # four 155 m lanes hold at most about 300 vehicles 2 m long; more is not a real intersection
+
+
+class Snapshot(_Wire):
+    """VI → monitor, a few times a wall-clock second and only while someone subscribes: where every controlled
+    vehicle of one intersection is, how fast it goes, who drives it and whether it has collided; the geometry
+    travels along so a viewer can draw the intersection to scale without the interactor's config."""
+
+    schema_version: Literal[2] = SCHEMA_VERSION
+    kind: Literal["snapshot"] = "snapshot"
+    intersection: IntersectionId
+    run_id: RunId
+    sim_time: NonNeg
+    episode: Count
+    lane_length: Annotated[float, Field(gt=0)]
+    conflict_offset: Annotated[float, Field(gt=0)]
+    model_version: Count
+    global_version: Count
+    collided_total: Count  # vehicles of this episode that collided so far (those that left included)
+    vehicles: bytes = Field(strict=True, max_length=SNAPSHOT_MAX_VEHICLES * SNAPSHOT_VEHICLE.itemsize)
+
+    @model_validator(mode="after")
+    def _records(self) -> "Snapshot":
+        if len(self.vehicles) % SNAPSHOT_VEHICLE.itemsize:
+            raise ValueError(f"vehicles hold {len(self.vehicles)} bytes, not a whole number of "
+                             f"{SNAPSHOT_VEHICLE.itemsize}-byte records")
+        rows = np.frombuffer(self.vehicles, dtype=SNAPSHOT_VEHICLE)
+        if not (np.isfinite(rows["position"]).all() and np.isfinite(rows["velocity"]).all()):
+            raise ValueError("vehicle positions or velocities contain NaN or inf")
+        if (rows["lane"] >= 4).any() or (rows["driver"] >= len(SNAPSHOT_DRIVERS)).any() or (rows["collided"] > 1).any():
+            raise ValueError("a vehicle's lane, driver or collided flag is not one of its codes")
+        return self
+
+    def rows(self) -> np.ndarray:
+        """The vehicles as :data:`SNAPSHOT_VEHICLE` records (read-only)."""
+        return np.frombuffer(self.vehicles, dtype=SNAPSHOT_VEHICLE)
+
+
+Message = ExperienceBatch | EdgeModel | Threshold | Clock | EdgeMetrics | RoundStart | LocalUpdate | GlobalModel | Snapshot
 MESSAGE_TYPES: dict[str, type[_Wire]] = {
     cls.model_fields["kind"].default: cls
-    for cls in (ExperienceBatch, EdgeModel, Threshold, Clock, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel)
+    for cls in (ExperienceBatch, EdgeModel, Threshold, Clock, EdgeMetrics, RoundStart, LocalUpdate, GlobalModel, Snapshot)
 }

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from common.messages import RESERVATION_HORIZON_S, STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Threshold
+from common.messages import (RESERVATION_HORIZON_S, STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Snapshot,
+                             Threshold)
 
 FEATURES = 4  # per vehicle in the state: position (ego) or gap (neighbour), velocity, acceleration, last action
 MAX_COUNT = 2**40  # versions, steps and counters: far beyond any real run, far below float/int trouble
@@ -44,6 +45,8 @@ class Bounds:
     max_weight_abs: float
     max_deadline_s: float
     v_max: float
+    lane_length: float = 150.0
+    conflict_offset: float = 5.0
 
     @classmethod
     def from_config(cls, cfg: DUCFConfig) -> "Bounds":
@@ -61,7 +64,7 @@ class Bounds:
         reach_a = max(abs(w.a_min), abs(w.a_max))
         return cls(cfg.state.features, low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
                    lim.max_density, cfg.store.max_records, cfg.federation.local_steps, lim.max_weight_abs,
-                   lim.max_deadline_s, w.v_max)
+                   lim.max_deadline_s, w.v_max, w.lane_length, w.conflict_offset)
 
 
 def experience_row_problems(b: Bounds, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray,
@@ -167,6 +170,23 @@ def edge_metrics_problem(b: Bounds, msg: EdgeMetrics) -> str | None:
     if msg.sim_time > b.max_sim_time:
         return "sim_time_out_of_range"
     return _counts_problem(msg.episode, msg.vehicles, msg.generated, msg.bytes_sent, msg.model_version)
+
+
+def snapshot_problem(b: Bounds, msg: Snapshot) -> str | None:
+    """A snapshot of another geometry would be drawn at the wrong scale; a vehicle outside the controlled path
+    (entry at lane_length, exit past the last conflict point after at most one step) or faster than v_max is
+    not one the interactor simulates."""
+    if abs(msg.lane_length - b.lane_length) > _TOL or abs(msg.conflict_offset - b.conflict_offset) > _TOL:
+        return "other_geometry"
+    if msg.sim_time > b.max_sim_time:
+        return "sim_time_out_of_range"
+    rows = msg.rows()
+    low = -(b.conflict_offset + b.v_max * 1.0) - _TOL  # a step of at most 1 s past the exit
+    if rows.size and ((rows["position"] < low).any() or (rows["position"] > b.lane_length + _TOL).any()):
+        return "position_out_of_range"
+    if rows.size and ((rows["velocity"] < -_TOL).any() or (rows["velocity"] > b.v_max + _TOL).any()):
+        return "velocity_out_of_range"
+    return _counts_problem(msg.episode, msg.model_version, msg.global_version, msg.collided_total)
 
 
 def decode_model(rejects, payload: bytes, cls, kind: str, shapes: Mapping[str, tuple[int, ...]], problem):

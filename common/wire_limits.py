@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 
 from common.codec import WireLimit
-from common.messages import EXPERIENCE_RECORD
+from common.messages import EXPERIENCE_RECORD, SNAPSHOT_MAX_VEHICLES, SNAPSHOT_VEHICLE
 from common.policy import expected_shapes
 
 #: Zenoh's ``transport/link/rx/max_message_size`` everywhere DUCF sets it: above every kind's cap below
@@ -44,8 +44,10 @@ def wire_limits(hidden: int = 64, max_batch_vehicles: int = 10_000) -> dict[str,
     batch = WireLimit(max_bytes=max_batch_vehicles * (record + vid) + _SMALL_BYTES, max_array_len=max_batch_vehicles,
                       max_bin_len=max_batch_vehicles * record)
     small = WireLimit(max_bytes=_SMALL_BYTES)
+    vehicles = SNAPSHOT_MAX_VEHICLES * SNAPSHOT_VEHICLE.itemsize
+    snapshot = WireLimit(max_bytes=vehicles + _SMALL_BYTES, max_bin_len=vehicles)
     return {"edge_model": model, "round_start": model, "local_update": model, "global_model": model,
-            "experience_batch": batch, "threshold": small, "clock": small, "edge_metrics": small}
+            "experience_batch": batch, "threshold": small, "clock": small, "edge_metrics": small, "snapshot": snapshot}
 
 
 def limits_from_config(cfg) -> dict[str, WireLimit]:

@@ -45,6 +45,8 @@ COMMANDS: dict[str, CommandSpec] = {
     "experiment": CommandSpec("experiments.cli", "experiment", ("edge_trainer", "torch", "matplotlib")),
     "eval": CommandSpec("deploy.commands", "eval_", ("vehicle_interactor",)),
     "export": CommandSpec("deploy.export", "export", ("onnx",), "pip install 'ducf[onnx]'"),
+    "dashboard": CommandSpec("deploy.dashboard.cli", "dashboard", ("starlette", "uvicorn", "websockets", "vehicle_interactor"),
+                             "pip install 'ducf[dashboard]'"),
 }
 
 

@@ -51,6 +51,8 @@ def up(
     ] = DEFAULT_MAX_RESTARTS,
     signing: Annotated[bool, typer.Option(
         help="a key set for the run (in --out/keys): rounds, models and updates signed and verified")] = True,
+    dashboard: Annotated[bool, typer.Option(help="serve the run's live page (`ducf dashboard`) on 127.0.0.1 (pip install 'ducf[dashboard]')")] = False,
+    dashboard_port: Annotated[int, typer.Option(min=1, max=65535, help="the live page's port (with --dashboard)")] = 8050,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_json: LogJsonOpt = False,
@@ -68,9 +70,17 @@ def up(
     import signal
 
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the run like Ctrl-C: tiers first
+    if dashboard:
+        from deploy.cli import COMMANDS
+
+        missing = COMMANDS["dashboard"].missing()
+        if missing:
+            fail(f"--dashboard needs {', '.join(missing)}, which this installation lacks (pip install 'ducf[dashboard]')")
+        typer.echo(f"dashboard: http://127.0.0.1:{dashboard_port}/", err=True)
     try:
         summary = run_up(parse_intersections(intersections), out, sets, config, port, resume, evaluate_seconds, progress=True,
-                         max_restarts=max_restarts, topology=topology, signing=signing)
+                         max_restarts=max_restarts, topology=topology, signing=signing,
+                         dashboard_port=dashboard_port if dashboard else None)
     except KeyboardInterrupt:
         typer.echo("ducf up: interrupted; every tier was stopped", err=True)
         raise typer.Exit(130) from None

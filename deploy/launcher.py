@@ -310,6 +310,7 @@ def run_up(
     on_tier_start=None,
     topology: str = SINGLE,
     signing: bool = True,
+    dashboard_port: int | None = None,
 ) -> dict:
     """Run one federated training over real processes; returns (and writes) the summary.
 
@@ -318,6 +319,8 @@ def run_up(
     or ``edge-cloud`` (a router per intersection and a cloud router on `port`; see `deploy.topology`).
     With `signing` (the default) the run gets its own key set in ``out/keys``: the aggregator and the
     trainers sign what steers the federation, and every tier verifies it (common/signing.py).
+    With `dashboard_port`, `ducf dashboard` serves the run's live page on 127.0.0.1 at that port (its log is
+    ``out/logs/dashboard.log``); it counts experience too only on the single router, where that moves nothing.
     """
     import shutil
 
@@ -340,7 +343,10 @@ def run_up(
     with open_network(network, watcher) as net:
         procs = Processes(out, endpoint, sets, config, on_start=on_tier_start)
         keyed = run_key_set(out / "keys", [x for x, _ in intersections]) if signing else None
+        viewer = None
         try:
+            if dashboard_port is not None:
+                viewer = start_dashboard(out, endpoint, dashboard_port, sets, config, watch_experience=network.topology == SINGLE)
             procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}",
                         *signing_sets(keyed, AGGREGATOR))
             for x, density in intersections:
@@ -352,6 +358,8 @@ def run_up(
             ca_code, gave_up = supervise(procs, watcher, cfg.federation.rounds, progress, max_restarts)
         finally:  # whatever happens here (Ctrl-C included), no tier outlives the launcher
             codes = procs.stop_all()
+            if viewer is not None:
+                stop_dashboard(viewer)
     codes["aggregator"] = ca_code
     wall = time.monotonic() - started
     stats = {name: merge_incarnations(procs.incarnations(name)) for name in procs.tiers}
@@ -396,6 +404,32 @@ def run_up(
     event(log, "up_done", wall_s=summary["wall_s"], rounds=len(rounds), restarts=sum(t["restarts"] for t in summary["tiers"].values()),
           gave_up=gave_up, summary=str(out / "summary.json"))
     return summary
+
+
+def start_dashboard(out: Path, endpoint: str, port: int, sets: list[str], config: Path | None,
+                    watch_experience: bool) -> subprocess.Popen:
+    """`ducf dashboard` on the run's router, as a process of its own: it is a client like any other, and its
+    work (decoding snapshots, serving the page) does not run in the launcher that counts the traffic."""
+    argv = [sys.executable, "-m", "deploy.cli", "dashboard", "--connect", endpoint, "--port", str(port)]
+    argv += ["--watch-experience"] if watch_experience else []
+    argv += ["--config", str(config)] if config is not None else []
+    for item in sets:
+        argv += ["--set", item]
+    with open(out / "logs" / "dashboard.log", "ab") as logfile:
+        process = subprocess.Popen(argv, stdout=logfile, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    event(log, "dashboard_started", url=f"http://127.0.0.1:{port}/", pid=process.pid)
+    return process
+
+
+def stop_dashboard(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM (uvicorn stops on it), then SIGKILL if it has not exited in `timeout_s`."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
 
 
 def supervise(procs: Processes, watcher: TrafficWatcher, rounds: int, progress: bool,

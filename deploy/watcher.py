@@ -27,7 +27,7 @@ MAX_METRICS_BYTES = 4096  # an EdgeMetrics message is a few hundred bytes
 
 #: the link each edge key travels on (common/keys.py parses the key)
 EDGE_LINKS = {"experience": "VI->ET", "clock": "VI->ET", "experience_batch": "VI->ET",
-              "model": "ET->VI", "threshold": "ET->VI", "metrics": "VI->monitor"}
+              "model": "ET->VI", "threshold": "ET->VI", "metrics": "VI->monitor", "snapshot": "VI->monitor"}
 
 
 def classify(key: str) -> tuple[str, str, str | None] | None:

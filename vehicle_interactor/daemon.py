@@ -28,8 +28,8 @@ import zenoh
 from common import keys
 from common.codec import RejectCounter, encode
 from common.config import DUCFConfig
-from common.messages import (EXPERIENCE_RECORD, STATE_DIM, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, GlobalModel, Threshold,
-                             experience_records)
+from common.messages import (EXPERIENCE_RECORD, SNAPSHOT_MAX_VEHICLES, SNAPSHOT_VEHICLE, STATE_DIM, Clock, EdgeMetrics, EdgeModel,
+                             ExperienceBatch, GlobalModel, Snapshot, Threshold, experience_records)
 from common.model_file import global_version_of, load_checked
 from common.policy import NumpyPolicy, expected_shapes
 from common.runtime import StopFlag, event
@@ -100,6 +100,9 @@ class VehicleInteractor:
         self.sim_clock = 0.0  # simulated seconds over all episodes: the experience clock the trainer paces on
         self.step_count = 0
         self.episodes_done: deque[dict] = deque(maxlen=KEEP_RECORDS)  # the newest episodes' metrics (stats)
+        self.snapshot_publisher = None  # declared in run(): its matching status says whether anyone watches
+        self.snapshots_sent = 0
+        self._next_snapshot = 0.0
         self._lock = threading.Lock()
         if cfg.vehicle.model_file:
             self.load_model_file(cfg.vehicle.model_file)
@@ -202,6 +205,8 @@ class VehicleInteractor:
             s.liveliness().declare_subscriber(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive, history=True),
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))
+        # DROP, unlike every other put: a picture for a viewer is better lost than slowing the world down
+        self.snapshot_publisher = s.declare_publisher(keys.edge_snapshot(x), congestion_control=zenoh.CongestionControl.DROP)
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:
@@ -219,6 +224,7 @@ class VehicleInteractor:
                 episode += 1
         finally:
             token.undeclare()
+            self.snapshot_publisher.undeclare()
             for sub in subs:
                 sub.undeclare()
 
@@ -242,6 +248,8 @@ class VehicleInteractor:
             exp = world.step(mode, policy if mode != "rule" else None, want_experience=vc.learn, model_share=share)
             if exp is not None and exp.state.shape[0]:
                 self.upload(exp, episode, policy, version, threshold)
+            if vc.snapshot_hz > 0 and time.monotonic() >= self._next_snapshot:
+                self.publish_snapshot(world, episode)
             self.sim_clock += dt
             self.step_count += 1
             if self.step_count % CLOCK_EVERY_STEPS == 0:
@@ -253,6 +261,25 @@ class VehicleInteractor:
         self.shield_totals = [a + b for a, b in zip(self.shield_totals, world.shield_stats)]
         self.publish_clock()
         self.publish_metrics(episode, world)
+
+    def publish_snapshot(self, world: World, episode: int) -> None:
+        """A picture of the vehicles, at most `vehicle.snapshot_hz` a wall-clock second and only while a subscriber
+        matches the key (Zenoh's matching status): with nobody watching it costs a clock read a step."""
+        self._next_snapshot = time.monotonic() + 1.0 / self.cfg.vehicle.snapshot_hz
+        if self.snapshot_publisher is None or not self.snapshot_publisher.matching_status.matching:
+            return
+        rows = world.snapshot(0)
+        n = min(rows["lane"].size, SNAPSHOT_MAX_VEHICLES)  # the nearest vehicles first would need a sort; never reached
+        records = np.zeros(n, dtype=SNAPSHOT_VEHICLE)
+        records["vehicle_id"] = rows["vehicle_id"][:n] & 0xFFFFFFFF
+        for name in ("lane", "driver", "collided", "position", "velocity"):
+            records[name] = rows[name][:n]
+        w = self.cfg.world
+        msg = Snapshot(intersection=self.intersection, run_id=self.run_id, sim_time=self.sim_clock, episode=episode,
+                       lane_length=w.lane_length, conflict_offset=w.conflict_offset, model_version=self.model_version,
+                       global_version=self.global_version, collided_total=int(world.tally.collided[0]), vehicles=records.tobytes())
+        self.snapshot_publisher.put(encode(msg))
+        self.snapshots_sent += 1
 
     def publish_clock(self) -> None:
         totals = self.counters.totals()
@@ -356,5 +383,6 @@ class VehicleInteractor:
             "per_vehicle": self.counters.per_vehicle(),
             "episodes": list(self.episodes_done),
             "run_id": self.run_id,
+            "snapshots_sent": self.snapshots_sent,
             "rejected": self.rejects.snapshot(),
         }

@@ -34,6 +34,7 @@ from vehicle_interactor.rule import (MODES, dagger_actions, mix_actions, model_d
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
 NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other
 ENGINES = ("compiled", "numpy")
+DRIVER_RULE, DRIVER_MODEL, DRIVER_FALLBACK = 0, 1, 2  # who chose a vehicle's action (common.messages.SNAPSHOT_DRIVERS)
 
 
 @dataclass
@@ -127,6 +128,7 @@ class World:
         self.trajectory: list[np.ndarray] | None = [] if record_trajectory else None
         self.vehicle_log: list[tuple] | None = [] if record_trajectory else None
         self._pending: _Pending | None = None  # set by observe(), consumed by advance()
+        self._last_step: tuple | None = None  # (fleet, egos, driver codes) of the last step(): what snapshot() reads
 
     # ------------------------------------------------------------------ time
     @property
@@ -149,6 +151,7 @@ class World:
         seen = self.observe(want_state=needs_state)
         n = seen.vehicle_id.size
         if n == 0:
+            self._last_step = None
             self._advance(np.zeros(0))
             return None
         a_model = None
@@ -158,9 +161,11 @@ class World:
         if mode != "rule" and a_model is None:
             a_model = np.zeros(n)
         action = mix_actions(mode, seen.rule_action, a_model, self.config.learning.mix_epsilon)
+        p = self._pending
+        drivers = np.full(n, DRIVER_RULE if mode == "rule" else DRIVER_MODEL, dtype=np.uint8)
         if mode == "dagger":
-            p = self._pending
-            action = self._dagger(p.fleet, p.egos, p.now, a_model, seen.rule_action, model_share)
+            action = self._dagger(p.fleet, p.egos, p.now, a_model, seen.rule_action, model_share, drivers)
+        self._last_step = (p.fleet, p.egos, drivers)
         self._advance(action)
         return seen if want_experience else None
 
@@ -332,8 +337,10 @@ class World:
         fleet.steps += active
         self.vehicle_steps += int(active.sum())
 
-    def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray, share: float) -> np.ndarray:
-        """Mode dagger's action per ego: the model's for its share of vehicles, unless the shield takes over."""
+    def _dagger(self, fleet: Fleet, egos, now: float, a_model: np.ndarray, a_rule: np.ndarray, share: float,
+                drivers: np.ndarray | None = None) -> np.ndarray:
+        """Mode dagger's action per ego: the model's for its share of vehicles, unless the shield takes over
+        (``drivers``, when given, is set to who chose each ego's action: rule, model or the fallback)."""
         self.shield_stats[1] += a_model.size
         driven = model_driven(fleet.vehicle_id[egos], share)
         breaks = None
@@ -343,7 +350,24 @@ class World:
                                    lead_gap, lead_v, self.world_params, self.rule)
             self.shield_stats[2] += int((driven & breaks).sum())
         self.shield_stats[0] += int(driven.sum())
+        if drivers is not None:
+            drivers[:] = np.where(driven, DRIVER_MODEL, DRIVER_RULE)
+            if breaks is not None:
+                drivers[driven & breaks] = DRIVER_FALLBACK
         return dagger_actions(a_model, a_rule, driven, breaks)
+
+    def snapshot(self, b: int = 0) -> dict[str, np.ndarray]:
+        """Intersection ``b``'s vehicles still controlled after the last `step`: id, lane, position, velocity,
+        collided and who drove them in that step (``DRIVER_*``) — what a viewer draws. Empty before any step."""
+        empty = {"vehicle_id": np.zeros(0, np.int64), "lane": np.zeros(0, np.int64), "position": np.zeros(0),
+                 "velocity": np.zeros(0), "collided": np.zeros(0, bool), "driver": np.zeros(0, np.uint8)}
+        if self._last_step is None:
+            return empty
+        fleet, (bs, lanes, slots), drivers = self._last_step
+        keep = (bs == b) & fleet.active[bs, lanes, slots]
+        at = (bs[keep], lanes[keep], slots[keep])
+        return {"vehicle_id": fleet.vehicle_id[at], "lane": lanes[keep], "position": fleet.position[at],
+                "velocity": fleet.velocity[at], "collided": fleet.collided[at], "driver": drivers[keep]}
 
     def _add_reservation(self, state: np.ndarray, fleet: Fleet, egos, now: float) -> None:
         """With ``state.features = "reservation"`` the last neighbour's block carries the ego's slot instead."""

@@ -15,7 +15,7 @@ from hypothesis.extra import numpy as hnp
 
 from common.codec import CodecError, RejectCounter, decode, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.messages import (
-    EXPERIENCE_RECORD, MESSAGE_TYPES, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, GlobalModel, LocalUpdate,
+    EXPERIENCE_RECORD, MESSAGE_TYPES, SNAPSHOT_VEHICLE, Snapshot, Clock, EdgeMetrics, EdgeModel, ExperienceBatch, GlobalModel, LocalUpdate,
     RoundStart, Threshold, WireWeights, experience_records,
 )
 
@@ -59,6 +59,8 @@ def samples() -> list:
         LocalUpdate(run_id=RUN, round=1, intersection="x2", weights=w, density=900.0, samples=4800, train_loss=0.01, steps=200),
         GlobalModel(run_id=RUN, round=1, version=2, weights=w, strategy="uniform"),
         Clock(run_id=RUN, intersection="x1", sim_time=12.5, generated=300, uploaded=280),
+        Snapshot(intersection="x1", run_id=RUN, sim_time=3.0, episode=0, lane_length=150.0, conflict_offset=5.0, model_version=2,
+                 global_version=1, collided_total=0, vehicles=np.zeros(3, dtype=SNAPSHOT_VEHICLE).tobytes()),
     ]
 
 
