@@ -53,11 +53,16 @@ def cut_site(seconds: float, site: str = "D"):
 
 
 def restart(service: str):
-    def apply(d: Deployment, api) -> None:
+    """Restart a router; its interface counters start again at 0, so what they held is kept aside."""
+    def apply(d: Deployment, api) -> dict:
+        held = site_bytes(d)
         d.compose("restart", service, timeout=120)
+        return {x: v for x, v in held.items() if service == f"zenohd-{x}"}
     return apply
 
 
+# a cut needs rounds after it: the run goes on without the site for as long as the cut lasts
+EXTRA_ROUNDS = {"site D cut off 60 s": 10, "site D cut off 20 s": 3}
 SCENARIOS = {
     "plain": lambda d, api: None,
     "latency 50 ms ± 5 ms": all_uplinks(lambda api, p: api.latency(p, 50, 10)),
@@ -112,6 +117,7 @@ def driving(model: Path, seconds: float, seeds: int) -> dict:
 
 
 def run_scenario(name: str, fault, rounds: int, deadline_s: float, eval_s: float, eval_seeds: int, tmp: Path) -> dict:
+    rounds += EXTRA_ROUNDS.get(name, 0)
     (tmp / "ducf.toml").write_text(f"[federation]\nrounds = {rounds}\nround_deadline_s = {deadline_s}\n")
     if not (tmp / "keys").exists():
         subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
@@ -123,10 +129,12 @@ def run_scenario(name: str, fault, rounds: int, deadline_s: float, eval_s: float
         wait_for(lambda: agg().get("next_round", 0) >= 1, 600, "round 0")
         start_round, started = agg()["next_round"], time.monotonic()
         before = site_bytes(d)
-        fault(d, toxiproxy_of(d.project))
+        held = fault(d, toxiproxy_of(d.project)) or {}  # counters of a restarted router, up to its restart
         wait_for(lambda: agg().get("next_round", 0) >= rounds, 1800, f"{rounds} rounds", poll_s=1.0)
         wall = time.monotonic() - started
         after = site_bytes(d)
+        for x, counts in held.items():
+            after[x] = {k: after[x][k] + counts[k] for k in counts}
         time.sleep(4)  # the sites settle: vehicles wait for a round that will not come
         final = agg()
         trainers = {x: d.health_file(f"trainer-{x}") for x in SITES}
@@ -157,7 +165,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="two scenarios (plain, a 20 s cut), 3 rounds each")
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--deadline", type=float, default=30.0, help="federation.round_deadline_s")
-    ap.add_argument("--only", help="run one scenario (its name)")
+    ap.add_argument("--only", action="append", help="run this scenario (repeatable); with --json, its entries in the file "
+                                                    "are replaced and the others kept")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     problem = docker_available()
@@ -165,7 +174,7 @@ def main() -> None:
         sys.exit(f"no Docker engine: {problem}")
     scenarios = QUICK if args.quick else SCENARIOS
     if args.only:
-        scenarios = {args.only: {**SCENARIOS, **QUICK}[args.only]}
+        scenarios = {name: {**SCENARIOS, **QUICK}[name] for name in args.only}
     rounds, eval_s, eval_seeds = (3, 30.0, 1) if args.quick else (args.rounds, 60.0, 2)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -173,6 +182,10 @@ def main() -> None:
             r = run_scenario(name, fault, rounds, args.deadline, eval_s, eval_seeds, Path(tmp))
             results.append(r)
             print(json.dumps(r), flush=True)
+    if args.only and args.json and args.json.exists():  # the other scenarios' entries stay, in their order
+        kept = {r["scenario"]: r for r in json.loads(args.json.read_text())["scenarios"]}
+        kept.update({r["scenario"]: r for r in results})
+        results = list(kept.values())
     print(f"\n{'scenario':28} rounds  s/round  uplink kB (A B C D)          site MB (A B C D)        lost  refused  model alone")
     for r in results:
         up = " ".join(f"{r['uplink_bytes'][x] / 1e3:6.0f}" for x in SITES)

@@ -37,7 +37,7 @@ def test_bench_wan_quick():
     rows = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     assert [r["scenario"] for r in rows] == ["plain", "site D cut off 20 s"], out
     for r in rows:
-        assert r["rounds_completed"] == 3 and r["rounds_unique"], r
+        assert r["rounds_completed"] >= 3 and r["rounds_unique"], r
         assert sum(r["experience_lost"].values()) == 0, r
         assert all(r["uplink_bytes"][x] > 0 and r["site_bytes"][x] > r["uplink_bytes"][x] for x in "ABCD"), r
     assert rows[1]["cut_off_sim_s"]["D"] > 0, rows[1]
