@@ -61,8 +61,9 @@ StatsOpt = Annotated[Optional[Path], typer.Option(help="write the daemon's count
 ConnectTimeoutOpt = Annotated[Optional[float], typer.Option(help="seconds to wait for the router (default: for ever)")]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING …")]
 MetricsPortOpt = Annotated[Optional[int], typer.Option(
-    "--metrics-port", min=1, max=65535, help="serve Prometheus metrics on http://HOST:PORT/metrics (default: off)")]
-MetricsHostOpt = Annotated[str, typer.Option("--metrics-host", help="the address /metrics listens on (0.0.0.0 in a container)")]
+    "--metrics-port", envvar="DUCF_METRICS_PORT", min=1, max=65535, help="serve Prometheus metrics on http://HOST:PORT/metrics (default: off)")]
+MetricsHostOpt = Annotated[str, typer.Option(
+    "--metrics-host", envvar="DUCF_METRICS_HOST", help="the address /metrics listens on (0.0.0.0 in a container)")]
 
 
 class _JsonFormatter(logging.Formatter):

@@ -109,6 +109,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     depends_on:
       zenohd:
         condition: service_healthy
@@ -132,6 +134,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "trainer", "--intersection", "A", "--density", "300", "--log-json",
               "--set", "store.path=/data/experience",
               "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-A.key"]
@@ -151,6 +155,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-A:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "vehicle", "--intersection", "A", "--density", "300", "--log-json",
               "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
@@ -173,6 +179,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "trainer", "--intersection", "B", "--density", "900", "--log-json",
               "--set", "store.path=/data/experience",
               "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-B.key"]
@@ -192,6 +200,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-B:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "vehicle", "--intersection", "B", "--density", "900", "--log-json",
               "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
@@ -214,6 +224,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "trainer", "--intersection", "C", "--density", "1500", "--log-json",
               "--set", "store.path=/data/experience",
               "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-C.key"]
@@ -233,6 +245,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-C:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "vehicle", "--intersection", "C", "--density", "1500", "--log-json",
               "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
@@ -255,6 +269,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "trainer", "--intersection", "D", "--density", "2100", "--log-json",
               "--set", "store.path=/data/experience",
               "--set", "security.trusted_keys=/keys/public.json", "--set", "security.signing_key=/keys/trainer-D.key"]
@@ -274,6 +290,8 @@ services:
     environment:
       DUCF_CONNECT: tcp/zenohd-D:7447
       DUCF_CONFIG: /config/ducf.toml
+      DUCF_METRICS_PORT: "9464"  # /metrics (common/metrics.py): what the monitoring profile scrapes
+      DUCF_METRICS_HOST: 0.0.0.0
     command: ["ducf", "vehicle", "--intersection", "D", "--density", "2100", "--log-json",
               "--set", "security.trusted_keys=/keys/public.json"]
     depends_on:
@@ -284,6 +302,26 @@ services:
       - ${DUCF_KEYS:-./keys}/public.json:/keys/public.json:ro
     healthcheck: *healthcheck
     networks: [site-D]
+
+  # ---- optional monitoring: `docker compose -f deploy/docker-compose.yml --profile monitoring up -d`
+  # Prometheus scrapes every daemon's /metrics (deploy/prometheus.yml). The sites' daemons are on their
+  # internal site networks only, so Prometheus joins each of them and the cloud network: it is the one
+  # container on both sides (it only scrapes; it routes nothing), and only when this profile is on.
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    profiles: ["monitoring"]
+    restart: unless-stopped
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    ports:
+      - "127.0.0.1:9090:9090"      # the Prometheus UI, from the host only
+    healthcheck:
+      test: ["CMD", "wget", "-qO-", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+    networks: [cloud, site-A, site-B, site-C, site-D]
 
 volumes:
   checkpoints:

@@ -28,6 +28,8 @@ DUCF_SERVICES = {"aggregator", *(f"{role}-{x}" for x in DENSITIES for role in ("
 CLOUD_ROUTER = "zenohd"  # the aggregator's router; every site router connects to it
 SITE_ROUTERS = {f"zenohd-{x}" for x in DENSITIES}
 ROUTERS = {CLOUD_ROUTER, *SITE_ROUTERS}
+MONITORING = {"prometheus"}  # the `monitoring` profile only
+PROMETHEUS_CONFIG = DEPLOY / "prometheus.yml"
 
 
 def router_of(service: str) -> str:
@@ -97,7 +99,7 @@ def mounts(service: dict) -> dict[str, str]:
 
 def test_compose_has_every_service_with_restart_and_healthcheck():
     services = load_compose()["services"]
-    assert set(services) == DUCF_SERVICES | ROUTERS
+    assert set(services) == DUCF_SERVICES | ROUTERS | MONITORING
     for name, service in services.items():
         assert service.get("restart") == "unless-stopped", name
         test = service.get("healthcheck", {}).get("test")
@@ -210,7 +212,7 @@ def test_compose_commands_are_argv_lists():
 
 def test_secure_override_adds_tls_to_every_command():
     base, secure = load_compose()["services"], load_compose(SECURE_COMPOSE)["services"]
-    assert set(secure) == set(base)
+    assert set(secure) == set(base) - MONITORING  # Prometheus scrapes plain HTTP on the container networks either way
     base_cmds, secure_cmds = compose_commands(), compose_commands(SECURE_COMPOSE)
     assert compose_healthchecks(SECURE_COMPOSE) == {}, "the health file needs no TLS: keep the base health checks"
     for name in DUCF_SERVICES:
@@ -501,7 +503,7 @@ def test_only_the_cloud_router_publishes_a_port_and_on_loopback():
     for path in (COMPOSE, WAN_COMPOSE, SECURE_COMPOSE):
         for name, service in load_compose(path)["services"].items():
             for port in service.get("ports") or ():
-                assert name == CLOUD_ROUTER and str(port).startswith("127.0.0.1:"), (path.name, name, port)
+                assert name in (CLOUD_ROUTER, *MONITORING) and str(port).startswith("127.0.0.1:"), (path.name, name, port)
 
 
 def test_wan_override_puts_toxiproxy_on_every_uplink_and_the_cloud_router_behind_it():
@@ -518,3 +520,29 @@ def test_wan_override_puts_toxiproxy_on_every_uplink_and_the_cloud_router_behind
         assert option(command, "--connect") == f"tcp/wan:{port}", x
         assert "wan" in wan[f"zenohd-{x}"]["depends_on"]
     assert len({p["listen"] for p in proxies.values()}) == len(proxies)
+
+
+# ------------------------------------------------------------------------------ the monitoring profile
+
+def test_prometheus_runs_only_in_the_monitoring_profile_on_every_network_it_scrapes():
+    compose = load_compose()
+    prometheus = compose["services"]["prometheus"]
+    assert prometheus["profiles"] == ["monitoring"]
+    assert mounts(prometheus)["/etc/prometheus/prometheus.yml"] == "./prometheus.yml"
+    nets = networks_of(compose)
+    for name in DUCF_SERVICES:  # each daemon's networks are all reachable from Prometheus
+        assert nets[name] <= nets["prometheus"], name
+    assert not any(s.get("profiles") for n, s in compose["services"].items() if n not in MONITORING)
+
+
+def test_every_daemon_serves_metrics_and_the_scrape_config_names_each_one():
+    compose = load_compose()
+    config = yaml.safe_load(PROMETHEUS_CONFIG.read_text())
+    targets = {t for job in config["scrape_configs"] for group in job["static_configs"] for t in group["targets"]}
+    expected = set()
+    for name in DUCF_SERVICES:
+        env = compose["services"][name]["environment"]
+        assert env["DUCF_METRICS_HOST"] == "0.0.0.0", name  # inside the container network, not its loopback
+        expected.add(f"{name}:{env['DUCF_METRICS_PORT']}")
+    assert targets == expected
+    assert all(job["job_name"] for job in config["scrape_configs"]) and config["global"]["scrape_interval"]
