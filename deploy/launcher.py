@@ -320,7 +320,7 @@ def run_up(
     With `signing` (the default) the run gets its own key set in ``out/keys``: the aggregator and the
     trainers sign what steers the federation, and every tier verifies it (common/signing.py).
     With `dashboard_port`, `ducf dashboard` serves the run's live page on 127.0.0.1 at that port (its log is
-    ``out/logs/dashboard.log``); it counts experience too only on the single router, where that moves nothing.
+    ``out/logs/dashboard.log``).
     """
     import shutil
 
@@ -346,7 +346,7 @@ def run_up(
         viewer = None
         try:
             if dashboard_port is not None:
-                viewer = start_dashboard(out, endpoint, dashboard_port, sets, config, watch_experience=network.topology == SINGLE)
+                viewer = start_dashboard(out, endpoint, dashboard_port, sets, config)
             procs.start("aggregator", "aggregator", "--set", f"federation.expected_trainers={len(intersections)}",
                         *signing_sets(keyed, AGGREGATOR))
             for x, density in intersections:
@@ -407,9 +407,11 @@ def run_up(
 
 
 def start_dashboard(out: Path, endpoint: str, port: int, sets: list[str], config: Path | None,
-                    watch_experience: bool) -> subprocess.Popen:
+                    watch_experience: bool = False) -> subprocess.Popen:
     """`ducf dashboard` on the run's router, as a process of its own: it is a client like any other, and its
-    work (decoding snapshots, serving the page) does not run in the launcher that counts the traffic."""
+    work (decoding snapshots, serving the page) does not run in the launcher that counts the traffic. It does
+    not subscribe to experience (`watch_experience`): one more subscriber of every vehicle's every step
+    would take CPU from the tiers, and the interactors' clocks already carry their counts."""
     argv = [sys.executable, "-m", "deploy.cli", "dashboard", "--connect", endpoint, "--port", str(port)]
     argv += ["--watch-experience"] if watch_experience else []
     argv += ["--config", str(config)] if config is not None else []

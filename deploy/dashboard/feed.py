@@ -7,7 +7,8 @@ The feed joins a router like any other client and subscribes only to light, low-
   feed, subscribes: the vehicle interactor asks Zenoh's matching status);
 * ``ducf/edge/*/clock``, ``/threshold``, ``/metrics`` — each interactor's counters (generated / uploaded:
   the share of experience discarded, live), each trainer's threshold and model version, per-episode
-  collisions;
+  collisions; clocks and thresholds come hundreds a second from a fast interactor, so all are counted
+  but at most ``decode_hz`` a second per intersection are decoded;
 * ``ducf/cloud/**`` — round starts (round, deadline), updates (who has sent, training loss), global
   models (the version on the road): a handful of messages a round;
 * ``ducf/alive/**`` (liveliness) — who is up, and restarts (a token that comes back);
@@ -53,8 +54,9 @@ class Feed:
     """The dashboard's state, fed by Zenoh callbacks; `state()` is the JSON the page draws."""
 
     def __init__(self, cfg: DUCFConfig, watch_experience: bool = False, max_intersections: int = 64, max_nodes: int = 1024,
-                 max_rounds: int = 200, max_episodes: int = 50) -> None:
-        self.cfg, self.watch_experience = cfg, watch_experience
+                 max_rounds: int = 200, max_episodes: int = 50, decode_hz: float = 5.0) -> None:
+        self.cfg, self.watch_experience, self.decode_hz = cfg, watch_experience, decode_hz
+        self._decoded_at: dict[tuple[str, str | None], float] = {}
         self.bounds = Bounds.from_config(cfg)
         self.rejects = RejectCounter(log, limits_from_config(cfg))
         self.max_intersections, self.max_nodes, self.max_rounds, self.max_episodes = max_intersections, max_nodes, max_rounds, max_episodes
@@ -125,12 +127,26 @@ class Feed:
             self.by_kind[kind][1] += size
         if kind in ("experience", "experience_batch", "model") and x is not None:
             return  # counted only
+        if kind in ("clock", "threshold") and not self._due(kind, x):
+            return  # counted; a page needs a few of these a second, an interactor sends hundreds
         handler = {"snapshot": self._snapshot, "clock": self._clock, "threshold": self._threshold, "metrics": self._metrics,
                    "round": self._round, "update": self._update}.get(kind)
         if key == keys.cloud_model():
             handler = self._global
         if handler is not None:
             handler(sample.payload, x)
+
+    def _due(self, kind: str, x: str | None) -> bool:
+        """Whether a `kind` message of `x` is to be decoded now: at most `decode_hz` a second per kind and
+        intersection (an unchecked key's intersection is only a dict key here, bounded below)."""
+        now = time.monotonic()
+        with self.lock:
+            last = self._decoded_at.get((kind, x))
+            if last is not None and now - last < 1.0 / self.decode_hz:
+                return False
+            if last is not None or len(self._decoded_at) < 4 * self.max_intersections:
+                self._decoded_at[kind, x] = now
+            return True
 
     def _slot(self, x: str | None, kind: str) -> dict | None:
         """The record of intersection `x` (made on first sight, up to `max_intersections`); call under the lock."""

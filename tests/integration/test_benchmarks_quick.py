@@ -61,6 +61,16 @@ def test_bench_scale_quick():
     assert re.search(r"goal met: every vehicle process ≤ 150 MB", out), out
 
 
+@pytest.mark.skipif(importlib.util.find_spec("uvicorn") is None or importlib.util.find_spec("websockets") is None,
+                    reason="bench_dashboard.py needs the dashboard extra: pip install -e '.[dashboard]'")
+def test_bench_dashboard_quick():
+    out = run("bench_dashboard.py", timeout=400)
+    assert re.search(rf"^repeat 0 dashboard=on : 3 rounds, {NUMBER} rounds/min.*snapshots decoded \d+", out, re.M), out
+    for side in ("off", "on"):
+        assert re.search(rf"^\| dashboard {side} \| 1 \| {NUMBER} \|", out, re.M), out
+    assert re.search(r"^with the dashboard and a page attached: [+-]\d+\.\d%", out, re.M), out
+
+
 def test_bench_step_quick():
     """DUCF's step rate, beside SUMO's where SUMO is installed (the bench extra)."""
     sumo = importlib.util.find_spec("libsumo") is not None

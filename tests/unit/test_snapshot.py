@@ -129,3 +129,57 @@ def test_whatever_arrives_the_feed_keeps_only_plausible_bounded_snapshots(edits,
     refused = sum(state["traffic"]["refusals"]["dashboard"].values())
     kept = state["snapshots"]
     assert refused + kept == len(intersections or ["A"])
+
+
+class FakePublisher:
+    """A publisher whose matching status the test sets (zenoh's says whether any subscriber matches)."""
+
+    def __init__(self, matching: bool) -> None:
+        self.matching_status = type("Status", (), {"matching": matching})()
+        self.sent: list[bytes] = []
+
+    def put(self, payload) -> None:
+        self.sent.append(payload)
+
+
+def test_the_vehicle_interactor_sends_snapshots_only_while_someone_subscribes():
+    import zenoh  # noqa: F401 - the daemon module needs it
+
+    from common.runtime import StopFlag
+    from tests.unit.fakes import FakeSession
+    from vehicle_interactor.daemon import VehicleInteractor
+
+    cfg = DUCFConfig()
+    vi = VehicleInteractor(cfg, FakeSession(), "A", 1500.0, StopFlag(install=False))
+    world = World(cfg, [1500.0], seed=1, engine="numpy")
+    for _ in range(100):
+        world.step("rule")
+    vi.snapshot_publisher = FakePublisher(matching=False)
+    vi.publish_snapshot(world, 0)
+    assert vi.snapshot_publisher.sent == [] and vi.snapshots_sent == 0
+    vi.snapshot_publisher = FakePublisher(matching=True)
+    vi.publish_snapshot(world, 0)
+    (payload,) = vi.snapshot_publisher.sent
+    msg = decode(payload, Snapshot, limit=wire_limits()["snapshot"])
+    assert snapshot_problem(BOUNDS, msg) is None and msg.intersection == "A" and msg.run_id == vi.run_id
+    assert sorted(msg.rows()["vehicle_id"].tolist()) == sorted(world.snapshot()["vehicle_id"].tolist())
+
+
+class AliveSample:
+    def __init__(self, key: str, up: bool) -> None:
+        import zenoh
+
+        self.key_expr, self.kind = key, zenoh.SampleKind.PUT if up else zenoh.SampleKind.DELETE
+
+
+def test_the_feed_counts_a_token_that_comes_back_as_a_restart():
+    feed = Feed(DUCFConfig(), max_nodes=2)
+    for up in (True, False, True, False, True):
+        feed.on_alive(AliveSample(keys.alive("trainer", "A"), up))
+    feed.on_alive(AliveSample(keys.alive("vehicle", "A"), True))
+    feed.on_alive(AliveSample(keys.alive("vehicle", "B"), True))  # over max_nodes
+    feed.on_alive(AliveSample("ducf/alive/trainer/a*b", True))
+    state = feed.state()
+    assert [(n["role"], n["id"], n["alive"], n["restarts"]) for n in state["nodes"]] == [("trainer", "A", True, 2),
+                                                                                        ("vehicle", "A", True, 0)]
+    assert state["traffic"]["refusals"]["dashboard"] == {"liveliness:bad_key": 1, "liveliness:too_many_nodes": 1}
