@@ -63,7 +63,7 @@ class Feed:
         self.lock = threading.Lock()
         self.started = time.time()
         self.links: dict = defaultdict(lambda: [0, 0])  # link → [messages, bytes] this feed received
-        self.by_kind: dict = defaultdict(lambda: [0, 0])
+        self.by_kind: dict = defaultdict(lambda: [0, 0])  # (link, kind) → [messages, bytes]
         self.intersections: dict[str, dict] = {}
         self.rounds: OrderedDict[int, dict] = OrderedDict()  # round → {"started", "deadline_s", "updates": {x: loss}}
         self.run_id: str | None = None
@@ -123,8 +123,8 @@ class Feed:
         with self.lock:
             self.links[link][0] += 1
             self.links[link][1] += size
-            self.by_kind[kind][0] += 1
-            self.by_kind[kind][1] += size
+            self.by_kind[link, kind][0] += 1
+            self.by_kind[link, kind][1] += size
         if kind in ("experience", "experience_batch", "model") and x is not None:
             return  # counted only
         if kind in ("clock", "threshold") and not self._due(kind, x):
@@ -320,7 +320,8 @@ class Feed:
                 },
                 "traffic": {
                     "links": {link: {"messages": n, "bytes": b} for link, (n, b) in sorted(self.links.items())},
-                    "by_kind": {kind: {"messages": n, "bytes": b} for kind, (n, b) in sorted(self.by_kind.items())},
+                    "by_kind": [{"link": link, "kind": kind, "messages": n, "bytes": b}
+                                for (link, kind), (n, b) in sorted(self.by_kind.items())],
                     "watch_experience": self.watch_experience,
                     "experience_from_clocks": experience,
                     "refusals": {"dashboard": self.rejects.snapshot(), **self.daemon_refusals},

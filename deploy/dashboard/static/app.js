@@ -221,7 +221,7 @@ function drawLosses(losses) {
 // ------------------------------------------------------------------ traffic and nodes
 function renderTraffic(state) {
   const t = state.traffic;
-  const rows = Object.entries(t.links).map(([link, v]) => [link, fmtInt(v.messages), fmtBytes(v.bytes)]);
+  const rows = t.by_kind.map(v => [`${v.link} ${v.kind}`, fmtInt(v.messages), fmtBytes(v.bytes)]);
   const exp = Object.values(t.experience_from_clocks);
   if (!t.watch_experience && exp.length) {
     rows.unshift(["VI->ET experience (interactors' counters)", fmtInt(exp.reduce((a, v) => a + v.messages, 0)),
