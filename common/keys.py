@@ -17,8 +17,9 @@ _EXPERIENCE_RE = re.compile(f"{PREFIX}/edge/({_ID})/vehicle/({_ID})/experience")
 _CLOUD_UPDATE_RE = re.compile(f"{PREFIX}/cloud/update/({_ID})")
 _ALIVE_RE = re.compile(f"{PREFIX}/alive/({_ID})/({_ID})")
 #: the leaf of every key under ``ducf/edge/<x>/`` (an experience key has its vehicle in between)
-EDGE_LEAVES = ("experience", "experience_batch", "clock", "model", "threshold", "metrics", "snapshot")
-_EDGE_RE = re.compile(f"{PREFIX}/edge/({_ID})/(?:vehicle/{_ID}/(experience)|(experience_batch|clock|model|threshold|metrics|snapshot))")
+EDGE_LEAVES = ("experience", "experience_batch", "clock", "model", "threshold", "metrics")
+_EDGE_RE = re.compile(f"{PREFIX}/edge/({_ID})/(?:vehicle/{_ID}/(experience)|(experience_batch|clock|model|threshold|metrics))")
+_SNAPSHOT_RE = re.compile(f"{PREFIX}/view/({_ID})/snapshot")
 
 ROLE_VI = "vehicle"
 ROLE_ET = "trainer"
@@ -89,13 +90,15 @@ def edge_metrics_all() -> str:
     return f"{PREFIX}/edge/*/metrics"
 
 
-def edge_snapshot(x: str) -> str:
-    """VI → monitor: the low-rate picture of ``x``'s vehicles, published only while a subscriber matches."""
-    return _edge(x, "snapshot")
+def snapshot(x: str) -> str:
+    """VI → viewer: the low-rate picture of ``x``'s vehicles, published only while a subscriber matches. Outside
+    ``ducf/edge/**`` and ``ducf/cloud/**`` on purpose: the watchers of `ducf up` subscribe to those, and a
+    subscriber there would make every interactor send snapshots nobody looks at."""
+    return f"{PREFIX}/view/{check_id(x, 'intersection id')}/snapshot"
 
 
-def edge_snapshot_all() -> str:
-    return f"{PREFIX}/edge/*/snapshot"
+def snapshot_all() -> str:
+    return f"{PREFIX}/view/*/snapshot"
 
 
 def cloud_update(x: str) -> str:
@@ -151,6 +154,12 @@ def parse_edge_key(key: object) -> tuple[str, str]:
     :data:`EDGE_LEAVES`): what a monitor needs to count traffic per intersection and kind."""
     x, experience, leaf = _parse(_EDGE_RE, key, f"an edge key ({PREFIX}/edge/<x>/<{'|'.join(EDGE_LEAVES)}>)")
     return x, experience or leaf
+
+
+def parse_snapshot_key(key: object) -> str:
+    """The intersection id of a ``ducf/view/<x>/snapshot`` key."""
+    (x,) = _parse(_SNAPSHOT_RE, key, f"a snapshot key ({PREFIX}/view/<x>/snapshot)")
+    return x
 
 
 def parse_alive_key(key: object) -> tuple[str, str]:

@@ -1,7 +1,8 @@
 """The router topologies of `ducf up`, and the byte-counting relay that measures the edge↔cloud links.
 
 ``single`` (the default): one embedded router; every tier connects to it; its watcher subscribes to
-``ducf/**``.
+``ducf/edge/**`` and ``ducf/cloud/**`` (everything the tiers send each other, and not ``ducf/view/**``: a
+subscriber there would make the vehicle interactors send their snapshots with no viewer watching).
 
 ``edge-cloud``: the paper's drawing. A cloud router (the aggregator connects there) and one router per
 intersection site (that site's vehicle interactor and edge trainer connect there); each site router
@@ -46,7 +47,7 @@ def endpoint(port: int) -> str:
 class RouterSpec:
     name: str
     port: int
-    watch: str  # the key expression its watcher subscribes to
+    watch: str  # the key expression(s) its watcher subscribes to, separated by spaces
     site: str | None = None  # a site router's intersection
     relay_port: int | None = None  # a site router connects here (its relay to the cloud router)
 
@@ -84,7 +85,7 @@ def plan(topology: str, intersections: list[str], port: int | None = None) -> Pl
         raise ValueError(f"topology must be one of {', '.join(TOPOLOGIES)}, got {topology!r}")
     first = port or free_tcp_port()
     if topology == SINGLE:
-        return Plan(SINGLE, (RouterSpec(SINGLE_ROUTER, first, f"{keys.PREFIX}/**"),))
+        return Plan(SINGLE, (RouterSpec(SINGLE_ROUTER, first, f"{keys.PREFIX}/edge/** {keys.PREFIX}/cloud/**"),))
     sites = tuple(RouterSpec(f"site-{x}", free_tcp_port(), f"{keys.PREFIX}/edge/{keys.check_id(x, 'intersection id')}/**",
                              site=x, relay_port=free_tcp_port()) for x in intersections)
     return Plan(EDGE_CLOUD, (RouterSpec(CLOUD, first, f"{keys.PREFIX}/cloud/**"), *sites))
@@ -223,7 +224,8 @@ def open_network(p: Plan, watcher) -> Iterator[Network]:
                          "connect/retry": {"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 2}}
             session = stack.enter_context(embedded_router([r.endpoint], extra))
             net.sessions[r.name] = session
-            stack.callback(session.declare_subscriber(r.watch, watcher.on(r.name)).undeclare)
+            for key in r.watch.split():  # the single router's watcher: the edge and the cloud keys, not the viewers'
+                stack.callback(session.declare_subscriber(key, watcher.on(r.name)).undeclare)
             event(log, "router_started", name=r.name, listen=r.endpoint, watch=r.watch,
                   uplink=endpoint(r.relay_port) if r.relay_port else None)
         yield net

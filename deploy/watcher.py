@@ -27,7 +27,7 @@ MAX_METRICS_BYTES = 4096  # an EdgeMetrics message is a few hundred bytes
 
 #: the link each edge key travels on (common/keys.py parses the key)
 EDGE_LINKS = {"experience": "VI->ET", "clock": "VI->ET", "experience_batch": "VI->ET",
-              "model": "ET->VI", "threshold": "ET->VI", "metrics": "VI->monitor", "snapshot": "VI->monitor"}
+              "model": "ET->VI", "threshold": "ET->VI", "metrics": "VI->monitor"}
 
 
 def classify(key: str) -> tuple[str, str, str | None] | None:
@@ -42,6 +42,10 @@ def classify(key: str) -> tuple[str, str, str | None] | None:
         return EDGE_LINKS[leaf], leaf, x
     try:
         return "ET->CA", "update", keys.parse_cloud_update_key(key)
+    except ValueError:
+        pass
+    try:
+        return "VI->viewer", "snapshot", keys.parse_snapshot_key(key)
     except ValueError:
         pass
     if key == keys.CLOUD_ROUND:

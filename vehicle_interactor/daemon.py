@@ -206,7 +206,7 @@ class VehicleInteractor:
         ]
         token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))
         # DROP, unlike every other put: a picture for a viewer is better lost than slowing the world down
-        self.snapshot_publisher = s.declare_publisher(keys.edge_snapshot(x), congestion_control=zenoh.CongestionControl.DROP)
+        self.snapshot_publisher = s.declare_publisher(keys.snapshot(x), congestion_control=zenoh.CongestionControl.DROP)
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:

@@ -3,7 +3,7 @@
 The feed joins a router like any other client and subscribes only to light, low-rate keys
 (docs/DESIGN-CHOICES.md, "Dashboard"):
 
-* ``ducf/edge/*/snapshot`` — the vehicles of each intersection (published only while someone, i.e. this
+* ``ducf/view/*/snapshot`` — the vehicles of each intersection (published only while someone, i.e. this
   feed, subscribes: the vehicle interactor asks Zenoh's matching status);
 * ``ducf/edge/*/clock``, ``/threshold``, ``/metrics`` — each interactor's counters (generated / uploaded:
   the share of experience discarded, live), each trainer's threshold and model version, per-episode
@@ -46,7 +46,7 @@ from deploy.watcher import classify
 
 log = logging.getLogger("ducf.dashboard")
 STATS_FIELDS = "role,intersection,rejected,model_version,global_version,version,next_round"
-_LIGHT_KEYS = ("ducf/edge/*/snapshot", "ducf/edge/*/clock", "ducf/edge/*/threshold", "ducf/edge/*/metrics", "ducf/cloud/**")
+_LIGHT_KEYS = ("ducf/view/*/snapshot", "ducf/edge/*/clock", "ducf/edge/*/threshold", "ducf/edge/*/metrics", "ducf/cloud/**")
 _EXPERIENCE_KEYS = ("ducf/edge/*/vehicle/*/experience", "ducf/edge/*/experience_batch")
 
 

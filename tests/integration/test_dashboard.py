@@ -132,3 +132,4 @@ def test_the_dashboard_shows_four_intersections_rounds_and_losses_in_a_real_brow
     final = state(port)
     assert final["snapshots"] > 0 and final["traffic"]["refusals"]["dashboard"] == {}
     assert process.poll() is None  # the federation ran on while being watched
+    assert f"dashboard: http://127.0.0.1:{port}/" in (tmp_path / "up.log").read_text()  # `ducf up --dashboard` says where

@@ -56,5 +56,6 @@ def test_the_three_daemons_serve_metrics_while_they_train(tmp_path):
     assert vehicle["ducf_experiences_generated_total"] >= vehicle["ducf_experiences_uploaded_total"] > 0
     assert vehicle["ducf_messages_received_total{kind=threshold}"] > 0
     assert vehicle["ducf_model_version"] > 0
+    assert vehicle["ducf_snapshots_sent_total"] == 0  # nobody subscribed to its snapshots
     for got in (aggregator, trainer, vehicle):
         assert "process_resident_memory_bytes" in got

@@ -65,9 +65,17 @@ def test_implausible_snapshots_are_refused_by_validation(over, reason):
     assert snapshot_problem(BOUNDS, snapshot(**over)) == reason
 
 
-def test_the_snapshot_key_is_a_monitor_link_of_its_intersection():
-    assert classify(keys.edge_snapshot("B")) == ("VI->monitor", "snapshot", "B")
-    assert keys.parse_edge_key(keys.edge_snapshot("B")) == ("B", "snapshot")
+def test_the_snapshot_key_is_a_viewer_link_of_its_intersection_that_no_launcher_watcher_matches():
+    import zenoh
+
+    from deploy.topology import EDGE_CLOUD, SINGLE, plan
+
+    assert classify(keys.snapshot("B")) == ("VI->viewer", "snapshot", "B")
+    assert keys.parse_snapshot_key(keys.snapshot("B")) == "B"
+    for topology in (SINGLE, EDGE_CLOUD):  # a watcher there would make every interactor send snapshots unwatched
+        for router in plan(topology, ["A", "B"], None).routers:
+            for key in router.watch.split():
+                assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(keys.snapshot_all())), (topology, key)
 
 
 def test_the_world_says_who_drove_each_vehicle():
@@ -89,15 +97,15 @@ def test_the_world_says_who_drove_each_vehicle():
 
 def test_the_feed_keeps_valid_snapshots_and_counts_the_rest():
     feed = Feed(DUCFConfig())
-    feed.on_sample(FakeSample(keys.edge_snapshot("A"), encode(snapshot())))
-    feed.on_sample(FakeSample(keys.edge_snapshot("B"), encode(snapshot())))  # the key names another intersection
-    feed.on_sample(FakeSample(keys.edge_snapshot("A"), encode(snapshot(vehicles=rows(1, velocity=99.0)))))
-    feed.on_sample(FakeSample(keys.edge_snapshot("A"), b"\x00garbage"))
+    feed.on_sample(FakeSample(keys.snapshot("A"), encode(snapshot())))
+    feed.on_sample(FakeSample(keys.snapshot("B"), encode(snapshot())))  # the key names another intersection
+    feed.on_sample(FakeSample(keys.snapshot("A"), encode(snapshot(vehicles=rows(1, velocity=99.0)))))
+    feed.on_sample(FakeSample(keys.snapshot("A"), b"\x00garbage"))
     state = feed.state()
     assert list(state["intersections"]) == ["A"] and len(state["intersections"]["A"]["snapshot"]["vehicles"]) == 4
     assert state["traffic"]["refusals"]["dashboard"] == {"snapshot:key_mismatch": 1, "snapshot:not_msgpack": 1,
                                                          "snapshot:velocity_out_of_range": 1}
-    assert state["traffic"]["links"]["VI->monitor"]["messages"] == 4
+    assert state["traffic"]["links"]["VI->viewer"]["messages"] == 4
 
 
 SUITE = settings(max_examples=80, suppress_health_check=[HealthCheck.too_slow])
@@ -115,7 +123,7 @@ def test_whatever_arrives_the_feed_keeps_only_plausible_bounded_snapshots(edits,
         raw = msgpack.unpackb(encode(snapshot(intersection=x)), raw=False)
         for name, value in edits:
             raw[name] = value
-        feed.on_sample(FakeSample(keys.edge_snapshot(x), msgpack.packb(raw, use_bin_type=True)))
+        feed.on_sample(FakeSample(keys.snapshot(x), msgpack.packb(raw, use_bin_type=True)))
     state = feed.state()
     assert len(state["intersections"]) <= 2
     for view in state["intersections"].values():
