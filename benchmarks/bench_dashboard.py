@@ -15,7 +15,8 @@ start-up): rounds per minute = 60 × (n − 1) / (arrival of the last global mod
 the arrivals seen by the launcher's traffic watcher, leaving out the first ``SKIP`` models (their rounds
 overlap the start-up of the tiers and of the dashboard). Printed: each run's rate, and per side the mean
 with a 95 % confidence interval (Student's t over the repeats), the difference of the means, and each
-repeat's on/off ratio (its two runs ran back to back) with their median. ``--summarize FILE`` prints the
+repeat's on/off ratio (its two runs ran back to back) with their median; and, independent of how busy the
+machine is, the CPU seconds of the dashboard process against those of every tier (``CpuMeter``). ``--summarize FILE`` prints the
 summary again from a ``--json`` file.
 ``--quick`` (two intersections, three rounds, one repeat) is a smoke run that
 tests/integration/test_benchmarks_quick.py runs, not a measurement.
@@ -27,6 +28,7 @@ import argparse
 import asyncio
 import json
 import math
+import os
 import shutil
 import statistics
 import tempfile
@@ -91,6 +93,50 @@ class Page(threading.Thread):
 SKIP = 3  # global models left out at the start: the first rounds overlap the tiers' (and the dashboard's) start-up
 
 
+class CpuMeter(threading.Thread):
+    """CPU seconds (user + system, /proc/<pid>/stat) of every tier and of the dashboard process, read a few
+    times a second; a process's last reading before it exits counts. Independent of how busy the machine is:
+    the dashboard's share of the run's CPU is what watching costs, whatever the rate noise."""
+
+    TICK = os.sysconf("SC_CLK_TCK")
+
+    def __init__(self, dashboard_port: int | None) -> None:
+        super().__init__(daemon=True)
+        self.pids: dict[int, str] = {}
+        self.cpu: dict[int, float] = {}
+        self.marker = None if dashboard_port is None else f"--port\0{dashboard_port}"
+        self.stopped = threading.Event()
+
+    def tier_started(self, name: str, pid: int) -> None:
+        self.pids[pid] = name
+
+    def _find_dashboard(self) -> None:
+        for entry in os.listdir("/proc"):
+            if entry.isdigit() and int(entry) not in self.pids:
+                try:
+                    cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().decode(errors="replace")
+                except OSError:
+                    continue
+                if "deploy.cli\0dashboard" in cmdline and self.marker in cmdline:
+                    self.pids[int(entry)] = "dashboard"
+
+    def run(self) -> None:
+        while not self.stopped.wait(0.25):
+            if self.marker is not None and "dashboard" not in self.pids.values():
+                self._find_dashboard()
+            for pid in list(self.pids):
+                try:
+                    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    self.cpu[pid] = (int(fields[11]) + int(fields[12])) / self.TICK
+                except (OSError, IndexError, ValueError):
+                    pass
+
+    def seconds(self) -> tuple[float, float]:
+        """(CPU seconds of the tiers, of the dashboard)."""
+        dash = sum(c for pid, c in self.cpu.items() if self.pids[pid] == "dashboard")
+        return sum(self.cpu.values()) - dash, dash
+
+
 def rounds_per_minute(times: list[float]) -> float | None:
     times = times[SKIP:] if len(times) > SKIP + 2 else times
     return 60.0 * (len(times) - 1) / (times[-1] - times[0]) if len(times) >= 2 and times[-1] > times[0] else None
@@ -99,22 +145,28 @@ def rounds_per_minute(times: list[float]) -> float | None:
 def one_run(intersections, rounds: int, dashboard: bool) -> dict:
     out = Path(tempfile.mkdtemp(prefix="bench-dashboard-"))
     watcher, page, port = TimedWatcher(), None, None
+    if dashboard:
+        port = free_tcp_port()
+    meter = CpuMeter(port)
+    meter.start()
     try:
         if dashboard:
-            port = free_tcp_port()
             page = Page(port)
             page.start()
         summary = run_up(intersections, out, [*FAST, f"federation.rounds={rounds}"], evaluate_seconds=0, progress=False,
-                         watcher=watcher, dashboard_port=port)
+                         watcher=watcher, dashboard_port=port, on_tier_start=meter.tier_started)
     finally:
+        meter.stopped.set()
+        meter.join(5)
         if page is not None:
             page.stopped.set()
             page.join(5)
         shutil.rmtree(out, ignore_errors=True)
+    tiers_cpu, dashboard_cpu = meter.seconds()
     return {"dashboard": dashboard, "rounds_completed": summary["rounds_completed"], "wall_s": summary["wall_s"],
             "rounds_per_minute": rounds_per_minute(watcher.model_times), "page_pushes": page.pushes if page else 0,
             "page_bytes": page.bytes if page else 0, "snapshots_decoded": page.snapshots if page else 0,
-            "snapshot_messages_at_router": summary["by_kind"].get("snapshot", {}).get("messages", 0)}
+            "tiers_cpu_s": round(tiers_cpu, 2), "dashboard_cpu_s": round(dashboard_cpu, 2)}
 
 
 def mean_ci(values: list[float]) -> tuple[float, float | None]:
@@ -147,7 +199,8 @@ def main() -> None:
             run = one_run(intersections, args.rounds, dashboard)
             runs.append({"repeat": r, **run})
             print(f"repeat {r} dashboard={'on ' if dashboard else 'off'}: {run['rounds_completed']} rounds, "
-                  f"{run['rounds_per_minute'] or 0:.1f} rounds/min, wall {run['wall_s']} s"
+                  f"{run['rounds_per_minute'] or 0:.1f} rounds/min, wall {run['wall_s']} s, CPU: tiers {run['tiers_cpu_s']} s"
+                  + (f", dashboard {run['dashboard_cpu_s']} s" if dashboard else "")
                   + (f", page pushes {run['page_pushes']} ({run['page_bytes'] / 1e6:.2f} MB), snapshots decoded {run['snapshots_decoded']}"
                      if dashboard else ""), flush=True)
     report(runs, args.intersections, args.rounds, args.repeats, args.json)
@@ -179,6 +232,13 @@ def report(runs: list[dict], intersections: str, rounds: int, repeats: int, path
         summary["paired_median_ratio"] = statistics.median(ratios)
         print(f"paired (each repeat's on/off, run back to back): median {statistics.median(ratios):.3f}, "
               f"each {', '.join(f'{q:.3f}' for q in ratios)}")
+    watched = [r for r in runs if r["dashboard"] and r.get("tiers_cpu_s")]
+    if watched:
+        shares = [r["dashboard_cpu_s"] / (r["tiers_cpu_s"] + r["dashboard_cpu_s"]) for r in watched]
+        per_round = [r["dashboard_cpu_s"] / r["rounds_completed"] for r in watched if r["rounds_completed"]]
+        summary["dashboard_cpu_share"], summary["dashboard_cpu_s_per_round"] = shares, per_round
+        print(f"the dashboard process's share of the run's CPU (tiers + dashboard): median {statistics.median(shares):.1%} "
+              f"(each {', '.join(f'{q:.1%}' for q in shares)}); {statistics.median(per_round) * 1000:.0f} ms of CPU a round")
     if path:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"machine": machine_line or machine(), "intersections": intersections, "rounds": rounds,

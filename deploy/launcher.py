@@ -3,7 +3,7 @@
 Every tier is its own OS process (a fresh interpreter, so no session is ever forked). The routers are
 sessions of the launcher's own process (`deploy.topology`: one router, or with ``--topology edge-cloud``
 a router per intersection site meshed with a cloud router, each site↔cloud link through a byte-counting
-relay). Each router session also watches the traffic it routes (`ducf/**` on the single router; a
+relay). Each router session also watches the traffic it routes (`ducf/edge/**` and `ducf/cloud/**` on the single router; a
 site's own keys on a site router, `ducf/cloud/**` on the cloud router) and counts messages and bytes per
 link and per router, which is how the communication figures of a run are measured on real messages.
 Queries (the start-up model and round fetches) are answered point to point and are not seen by the

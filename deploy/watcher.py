@@ -71,7 +71,8 @@ class Recent(list):
 
 @dataclass
 class TrafficWatcher:
-    """Counts every sample on `ducf/**` per link and per key kind; keeps metrics and model messages.
+    """Counts every sample it is given (the launcher's routers: `ducf/edge/**`, `ducf/cloud/**`) per link and per
+    key kind; keeps metrics and model messages.
 
     Whatever peers publish (a hostile client may put any number of valid-looking messages on `ducf/**`),
     what it keeps is bounded:

@@ -32,7 +32,7 @@ def scrape(port: int) -> dict[str, float] | None:
 def test_the_three_daemons_serve_metrics_while_they_train(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     ports = {name: free_tcp_port() for name in ("aggregator", "trainer-A", "vehicle-A")}
-    procs = Processes(tmp_path, endpoint, [*FAST, "federation.rounds=3", f"store.path={tmp_path / 'store'}",
+    procs = Processes(tmp_path, endpoint, [*FAST, "federation.rounds=3", "federation.linger=true", f"store.path={tmp_path / 'store'}",
                                            f"federation.checkpoint_dir={tmp_path / 'ckpt'}"], None)
     try:
         procs.start("router", "router", "--listen", endpoint, daemon=False)
@@ -40,7 +40,7 @@ def test_the_three_daemons_serve_metrics_while_they_train(tmp_path):
         procs.start("trainer-A", "trainer", "--intersection", "A", "--density", "1200", "--metrics-port", str(ports["trainer-A"]))
         procs.start("vehicle-A", "vehicle", "--intersection", "A", "--density", "1200", "--metrics-port", str(ports["vehicle-A"]))
 
-        def rounds_done() -> bool:
+        def rounds_done() -> bool:  # the aggregator lingers after its last round: its /metrics stays up
             got = scrape(ports["aggregator"])
             return bool(got) and got.get("ducf_round_duration_seconds_count", 0) >= 2
 
