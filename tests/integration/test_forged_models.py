@@ -52,7 +52,7 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
             copies = [encode(msg.model_copy(update={"weights": weights_to_wire(evil)})),
                       encode(msg.model_copy(update={"signature": None})),
                       encode(msg.model_copy(update={"version": 2**40}))]
-            if first and msg.round >= 2:
+            if first and msg.round == 2:  # not the last round's: the trainer is still there to refuse it
                 copies.append(first[0])  # a replay of round 0's model: signed by the aggregator, but old
             first.append(payload)
             for copy in copies:
@@ -68,15 +68,15 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
     thread = threading.Thread(target=forger, daemon=True)
     thread.start()
     try:
-        summary = run_up([("A", 900.0)], tmp_path, [*FAST, "federation.rounds=3"], port=port, evaluate_seconds=0, progress=False)
+        summary = run_up([("A", 900.0)], tmp_path, [*FAST, "federation.rounds=4"], port=port, evaluate_seconds=0, progress=False)
     finally:
         stop.set()
         thread.join(30)
     assert forged, "the forger never saw a global model"
-    assert sorted(r["round"] for r in summary["rounds"]) == [0, 1, 2]
+    assert sorted(r["round"] for r in summary["rounds"]) == [0, 1, 2, 3]
     result = read_model_message(summary["global_model"])
     ckpt = load_latest_checkpoint(tmp_path / "aggregator")
-    assert (result.round, result.version) == (ckpt.round, ckpt.version) == (2, 3)
+    assert (result.round, result.version) == (ckpt.round, ckpt.version) == (3, 4)
     got = wire_to_arrays(result.weights)
     assert got.keys() == ckpt.arrays.keys()
     for name, array in ckpt.arrays.items():
@@ -86,4 +86,4 @@ def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):
         assert refused.get(f"global_model:{reason}", 0) >= 1, refused
     # learning on the road went on: the trainer adopted the last round's model and its vehicles drove it
     trainer = json.loads((tmp_path / "stats" / "trainer-A.json").read_text())
-    assert trainer["global_version"] == 3
+    assert trainer["global_version"] == 4
