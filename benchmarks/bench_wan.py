@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deploy.compose_driver import Deployment, docker_available, wait_for  # noqa: E402
+from deploy.compose_driver import Deployment, compose_env, docker_available, wait_for  # noqa: E402
 from deploy.wan import toxiproxy_of, uplink  # noqa: E402
 
 FILES = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.wan.yml"]
@@ -85,24 +83,18 @@ def site_bytes(d: Deployment) -> dict[str, dict[str, int]]:
 
 def fetch_global_model(out: Path) -> Path:
     """The aggregator's newest global model, from the host through the published cloud router."""
-    import zenoh
-
     from common import keys
     from common.codec import decode
+    from common.config import ZenohParams
     from common.messages import GlobalModel
     from common.model_file import write_model_file
+    from common.zenoh_session import get_latest, open_session
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", '["tcp/127.0.0.1:7447"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf) as session:
-        for _ in range(20):
-            for reply in session.get(keys.cloud_model(), timeout=5.0):
-                if reply.ok is not None:
-                    return write_model_file(out, decode(reply.ok.payload.to_bytes(), GlobalModel))
-            time.sleep(0.5)
-    raise RuntimeError("no global model from the cloud router")
+    with open_session(ZenohParams(connect=("tcp/127.0.0.1:7447",)), connect_timeout_s=10.0) as session:
+        payload = get_latest(session, keys.cloud_model(), timeout_s=10.0)
+    if payload is None:
+        raise RuntimeError("no global model from the cloud router")
+    return write_model_file(out, decode(payload, GlobalModel))
 
 
 def driving(model: Path, seconds: float, seeds: int) -> dict:
@@ -118,11 +110,7 @@ def driving(model: Path, seconds: float, seeds: int) -> dict:
 
 def run_scenario(name: str, fault, rounds: int, deadline_s: float, eval_s: float, eval_seeds: int, tmp: Path) -> dict:
     rounds += EXTRA_ROUNDS.get(name, 0)
-    (tmp / "ducf.toml").write_text(f"[federation]\nrounds = {rounds}\nround_deadline_s = {deadline_s}\n")
-    if not (tmp / "keys").exists():
-        subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
-    d = Deployment(FILES, dict(os.environ, COMPOSE_PROJECT_NAME=f"ducfbenchwan{uuid.uuid4().hex[:6]}",
-                               DUCF_TOML=str(tmp / "ducf.toml"), DUCF_KEYS=str(tmp / "keys")))
+    d = Deployment(FILES, compose_env(tmp, f"[federation]\nrounds = {rounds}\nround_deadline_s = {deadline_s}\n", "ducfbenchwan"))
     try:
         d.compose("up", "-d", "--build", "--wait", "--wait-timeout", "600", timeout=1800)
         agg = lambda: d.health_file("aggregator") or {}  # noqa: E731

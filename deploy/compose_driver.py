@@ -11,9 +11,11 @@ counters (the host's /proc of another user's process).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import time
+import uuid
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,6 +44,35 @@ def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 2.0):
             return value
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def compose_env(tmp: Path, toml: str, project_prefix: str, **extra: str) -> dict[str, str]:
+    """The environment of a deployment of one's own: a TOML (DUCF_TOML), a key set made as deploy/README
+    says (`ducf keys init`, DUCF_KEYS, kept if ``tmp`` has one) and a fresh project name."""
+    (tmp / "ducf.toml").write_text(toml)
+    if not (tmp / "keys").exists():
+        subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
+    return dict(os.environ, COMPOSE_PROJECT_NAME=f"{project_prefix}{uuid.uuid4().hex[:6]}", DUCF_TOML=str(tmp / "ducf.toml"),
+                DUCF_KEYS=str(tmp / "keys"), **extra)
+
+
+def connection_probe(targets: list[tuple[str, int]]) -> str:
+    """Python code, to run inside a container, that prints each (host, port) it can open a TCP connection
+    to (3 s each, all at once)."""
+    return ("import socket\n"
+            "from concurrent.futures import ThreadPoolExecutor\n"
+            "def reach(target):\n"
+            "    try:\n"
+            "        socket.create_connection(target, timeout=3).close(); return target\n"
+            "    except OSError:\n"
+            "        return None\n"
+            f"for t in ThreadPoolExecutor(32).map(reach, {targets!r}):\n"
+            "    if t: print(*t)\n")
+
+
+def reached(stdout: str) -> list[tuple[str, int]]:
+    """What :func:`connection_probe` printed."""
+    return [(h, int(p)) for h, p in (line.split() for line in stdout.splitlines() if line.strip())]
 
 
 def interface_bytes(pid: int | str) -> dict[str, tuple[int, int]]:

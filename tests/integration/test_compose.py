@@ -19,12 +19,10 @@ import os
 import signal
 import subprocess
 import time
-import uuid
-from pathlib import Path
 
 import pytest
 
-from deploy.compose_driver import ROOT, Deployment, docker_available, wait_for
+from deploy.compose_driver import ROOT, Deployment, compose_env, wait_for
 
 PLAIN = ["-f", "deploy/docker-compose.yml"]
 SECURE = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.secure.yml"]
@@ -43,40 +41,10 @@ def aggregator_rounds(d: Deployment) -> int:
 
 
 @pytest.fixture(scope="module")
-def engine():
-    problem = docker_available()
-    if problem is not None:
-        if os.environ.get("DUCF_REQUIRE_DOCKER") == "1":
-            pytest.fail(f"DUCF_REQUIRE_DOCKER=1 but no Docker engine: {problem}")
-        pytest.skip(f"no Docker engine here ({problem}): run ../shared/bin/docker-setup.sh to run the compose tests")
-
-
-def make_env(tmp: Path, rounds: int, **extra: str) -> dict[str, str]:
-    """A test TOML (DUCF_TOML), a key set made as deploy/README says (`ducf keys init`, DUCF_KEYS), and a
-    project name of the tests' own."""
-    toml = tmp / "ducf.toml"
-    toml.write_text(f"[federation]\nrounds = {rounds}\n")
-    subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
-    return dict(os.environ, COMPOSE_PROJECT_NAME=f"ducftest{uuid.uuid4().hex[:6]}", DUCF_TOML=str(toml),
-                DUCF_KEYS=str(tmp / "keys"), **extra)
-
-
-@pytest.fixture(scope="module")
-def plain(engine, tmp_path_factory):
-    d = Deployment(PLAIN, make_env(tmp_path_factory.mktemp("compose"), ROUNDS))
+def plain(docker_engine, tmp_path_factory):
+    d = Deployment(PLAIN, compose_env(tmp_path_factory.mktemp("compose"), f"[federation]\nrounds = {ROUNDS}\n", "ducftest"))
     yield d
     d.compose("down", "-v", "--remove-orphans", timeout=300, check=False)
-
-
-@pytest.fixture(autouse=True)
-def logs_on_failure(request):
-    """Every service's logs in the report of a test that failed."""
-    yield
-    report = getattr(request.node, "rep_call", None)
-    if report is not None and report.failed:
-        for name in ("plain", "secure"):
-            if name in request.fixturenames:
-                print(f"==== docker compose logs ({name}) ====\n{request.getfixturevalue(name).logs()}")
 
 
 # ------------------------------------------------------------------------------------- plain profile
@@ -159,7 +127,7 @@ def test_each_image_is_built_once_and_the_lean_one_is_lean(plain):
 
 
 @pytest.mark.parametrize("image", ["ducf-lean:local", "ducf-trainer:local"])
-def test_every_image_runs_every_command_it_ships(engine, image):
+def test_every_image_runs_every_command_it_ships(docker_engine, image):
     def run(*argv: str) -> subprocess.CompletedProcess:
         return subprocess.run(["docker", "run", "--rm", "--network", "none", image, *argv], capture_output=True, text=True, timeout=180)
 
@@ -209,11 +177,11 @@ def test_down_v_removes_the_state(plain):
 # ------------------------------------------------------------------------------------ secured profile
 
 @pytest.fixture(scope="module")
-def secure(engine, tmp_path_factory):
+def secure(docker_engine, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("secure")
     certs = tmp / "certs"
     subprocess.run(["bash", "deploy/make_certs.sh", str(certs)], cwd=ROOT, check=True, capture_output=True, timeout=120)
-    d = Deployment(SECURE, make_env(tmp, SECURE_ROUNDS, DUCF_CERTS=str(certs)))
+    d = Deployment(SECURE, compose_env(tmp, f"[federation]\nrounds = {SECURE_ROUNDS}\n", "ducftest", DUCF_CERTS=str(certs)))
     yield d
     d.compose("down", "-v", "--remove-orphans", timeout=300, check=False)
 

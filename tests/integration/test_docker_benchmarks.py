@@ -4,25 +4,18 @@ as processes, checked for a zero exit and the figures they print (not for how fa
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
 
 import pytest
 
-from deploy.compose_driver import ROOT, docker_available
+from deploy.compose_driver import ROOT
 
 pytestmark = [pytest.mark.docker, pytest.mark.integration]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def engine():
-    problem = docker_available()
-    if problem is not None:
-        if os.environ.get("DUCF_REQUIRE_DOCKER") == "1":
-            pytest.fail(f"DUCF_REQUIRE_DOCKER=1 but no Docker engine: {problem}")
-        pytest.skip(f"no Docker engine here ({problem})")
+pytestmark.append(pytest.mark.usefixtures("docker_engine"))
 
 
 def run(script: str, timeout: float) -> str:

@@ -11,13 +11,12 @@ it added are removed); one it created is left with `swarm leave --force`.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import uuid
 
 import pytest
 
-from deploy.compose_driver import ROOT, Deployment, docker_available, wait_for
+from deploy.compose_driver import ROOT, Deployment, compose_env, connection_probe, reached, wait_for
 
 SITES = ("A", "B", "C", "D")
 LABELS = ["ducf.cloud=true", *(f"ducf.site-{x}=true" for x in SITES)]
@@ -34,19 +33,10 @@ def docker(*argv: str, timeout: float = 120, check: bool = True, env: dict | Non
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    problem = docker_available()
-    if problem is not None:
-        if os.environ.get("DUCF_REQUIRE_DOCKER") == "1":
-            pytest.fail(f"DUCF_REQUIRE_DOCKER=1 but no Docker engine: {problem}")
-        pytest.skip(f"no Docker engine here ({problem}): run ../shared/bin/docker-setup.sh to run the Swarm test")
-    tmp = tmp_path_factory.mktemp("swarm")
-    (tmp / "ducf.toml").write_text(f"[federation]\nrounds = {ROUNDS}\n")
-    subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
-    env = dict(os.environ, DUCF_TOML=str(tmp / "ducf.toml"), DUCF_KEYS=str(tmp / "keys"))
+def stack(docker_engine, tmp_path_factory):
+    env = compose_env(tmp_path_factory.mktemp("swarm"), f"[federation]\nrounds = {ROUNDS}\n", "ducfswarmbuild")
     # the images, built on the node as the recipe says (cached: the compose tests built them)
-    Deployment(["-f", "deploy/docker-compose.yml"], dict(env, COMPOSE_PROJECT_NAME="ducfswarmbuild")).compose(
-        "build", timeout=1800)
+    Deployment(["-f", "deploy/docker-compose.yml"], env).compose("build", timeout=1800)
     created = docker("info", "--format", "{{.Swarm.LocalNodeState}}").stdout.strip() != "active"
     if created:
         docker("swarm", "init", "--advertise-addr", "127.0.0.1")
@@ -109,11 +99,6 @@ def test_the_overlay_networks_keep_the_sites_apart(stack):
     cid = task_container(stack, "vehicle-D")
     nets = json.loads(docker("inspect", "-f", "{{json .NetworkSettings.Networks}}", cid).stdout)
     assert set(nets) == {f"{stack}_site-D"}, set(nets)
-    code = ("import socket\n"
-            "for host in ('zenohd', 'aggregator', 'zenohd-D'):\n"
-            "    try:\n"
-            "        socket.create_connection((host, 7447), timeout=3).close(); print(host)\n"
-            "    except OSError:\n"
-            "        pass\n")
-    reached = docker("exec", cid, "python", "-c", code, timeout=60).stdout.split()
-    assert reached == ["zenohd-D"], reached
+    probe = connection_probe([(host, 7447) for host in ("zenohd", "aggregator", "zenohd-D")])
+    hosts = [host for host, _ in reached(docker("exec", cid, "python", "-c", probe, timeout=60).stdout)]
+    assert hosts == ["zenohd-D"], hosts

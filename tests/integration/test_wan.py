@@ -10,14 +10,12 @@ lost (what its vehicles uploaded, its trainer stored). Traffic is read on the co
 
 from __future__ import annotations
 
-import os
-import subprocess
+import json
 import time
-import uuid
 
 import pytest
 
-from deploy.compose_driver import Deployment, docker_available, wait_for
+from deploy.compose_driver import Deployment, compose_env, connection_probe, reached, wait_for
 from deploy.wan import toxiproxy_of, uplink
 
 FILES = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.wan.yml"]
@@ -31,43 +29,17 @@ pytestmark = [pytest.mark.docker, pytest.mark.integration]
 
 
 @pytest.fixture(scope="module")
-def wan(tmp_path_factory):
-    problem = docker_available()
-    if problem is not None:
-        if os.environ.get("DUCF_REQUIRE_DOCKER") == "1":
-            pytest.fail(f"DUCF_REQUIRE_DOCKER=1 but no Docker engine: {problem}")
-        pytest.skip(f"no Docker engine here ({problem}): run ../shared/bin/docker-setup.sh to run the WAN tests")
-    tmp = tmp_path_factory.mktemp("wan")
-    (tmp / "ducf.toml").write_text(f"[federation]\nrounds = {ROUNDS}\nround_deadline_s = {DEADLINE_S}\n")
-    subprocess.run(["ducf", "keys", "init", str(tmp / "keys")], check=True, capture_output=True, timeout=60)
-    d = Deployment(FILES, dict(os.environ, COMPOSE_PROJECT_NAME=f"ducfwan{uuid.uuid4().hex[:6]}", DUCF_TOML=str(tmp / "ducf.toml"),
-                               DUCF_KEYS=str(tmp / "keys")))
+def wan(docker_engine, tmp_path_factory):
+    d = Deployment(FILES, compose_env(tmp_path_factory.mktemp("wan"), f"[federation]\nrounds = {ROUNDS}\nround_deadline_s = {DEADLINE_S}\n",
+                                      "ducfwan"))
     d.compose("up", "-d", "--build", "--wait", "--wait-timeout", "600", timeout=UP_TIMEOUT_S)
     yield d
     d.compose("down", "-v", "--remove-orphans", timeout=300, check=False)
 
 
-@pytest.fixture(autouse=True)
-def logs_on_failure(request):
-    yield
-    report = getattr(request.node, "rep_call", None)
-    if report is not None and report.failed and "wan" in request.fixturenames:
-        print(f"==== docker compose logs ====\n{request.getfixturevalue('wan').logs()}")
-
-
 def can_connect(d: Deployment, service: str, targets: list[tuple[str, int]]) -> list[tuple[str, int]]:
     """The (host, port) targets a service's container can open a TCP connection to."""
-    code = ("import socket\n"
-            "from concurrent.futures import ThreadPoolExecutor\n"
-            "def reach(target):\n"
-            "    try:\n"
-            "        socket.create_connection(target, timeout=3).close(); return target\n"
-            "    except OSError:\n"
-            "        return None\n"
-            f"for t in ThreadPoolExecutor(32).map(reach, {targets!r}):\n"
-            "    if t: print(*t)\n")
-    r = d.compose("exec", "-T", service, "python", "-c", code, timeout=120)
-    return [(h, int(p)) for h, p in (line.split() for line in r.stdout.splitlines() if line.strip())]
+    return reached(d.compose("exec", "-T", service, "python", "-c", connection_probe(targets), timeout=120).stdout)
 
 
 def test_every_service_is_healthy_and_only_the_cloud_router_is_published_on_loopback(wan):
@@ -76,7 +48,7 @@ def test_every_service_is_healthy_and_only_the_cloud_router_is_published_on_loop
     assert all(row.get("Health") == "healthy" for row in states.values()), {s: row.get("Health") for s, row in states.items()}
     for service in states:
         ports = wan.inspect(service, "{{json .NetworkSettings.Ports}}")
-        bound = [b for b in __import__("json").loads(ports).values() if b]
+        bound = [b for b in json.loads(ports).values() if b]
         if service == "zenohd":
             assert all(b["HostIp"] == "127.0.0.1" for binding in bound for b in binding), bound
         else:
