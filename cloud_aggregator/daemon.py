@@ -23,9 +23,8 @@ import threading
 import time
 from pathlib import Path
 
-import zenoh
-
 from common import keys, metrics
+from common.bus import Bus, Message
 from common.codec import RejectCounter, encode, weights_to_wire
 from common.config import DUCFConfig
 from common.messages import GlobalModel, LocalUpdate, RoundStart
@@ -66,8 +65,8 @@ def load_or_create_run_id(directory: str | Path) -> str:
 
 
 class CloudAggregator:
-    def __init__(self, cfg: DUCFConfig, session: zenoh.Session, stop: StopFlag):
-        self.cfg, self.session, self.stop = cfg, session, stop
+    def __init__(self, cfg: DUCFConfig, bus: Bus, stop: StopFlag):
+        self.cfg, self.bus, self.stop = cfg, bus, stop
         fed = cfg.federation
         self.strategy = make_strategy(fed.strategy, trim_fraction=fed.trim_fraction, update_norm_bound=fed.update_norm_bound)
         self.bounds = Bounds.from_config(cfg)
@@ -92,11 +91,11 @@ class CloudAggregator:
         self._round_payload: bytes | None = None
 
     # ------------------------------------------------------------------ wire inputs
-    def on_update(self, sample: zenoh.Sample) -> None:
+    def on_update(self, sample: Message) -> None:
         try:
-            sender = keys.parse_cloud_update_key(sample.key_expr)
+            sender = keys.parse_cloud_update_key(sample.key)
         except ValueError:  # a key chunk that is not an id (ducf/cloud/update/a.b, a 60 kB name)
-            return self.rejects.refuse("local_update", "bad_key", str(sample.key_expr)[:120])
+            return self.rejects.refuse("local_update", "bad_key", sample.key[:120])
         got = decode_model(self.rejects, sample.payload, LocalUpdate, "local_update", self.shapes,
                            lambda m, a: "key_mismatch" if sender != m.intersection
                            else self.signer.problem(m) or local_update_problem(self.bounds, m, a))
@@ -118,43 +117,39 @@ class CloudAggregator:
             return self.rejects.refuse("local_update", problem, f"intersection={msg.intersection} round={msg.round}")
         event(log, "update_received", round=msg.round, intersection=msg.intersection, samples=msg.samples, train_loss=msg.train_loss)
 
-    def on_alive(self, sample: zenoh.Sample) -> None:
+    def on_alive(self, key: str, up: bool) -> None:
         try:
-            role, node = keys.parse_alive_key(sample.key_expr)
+            role, node = keys.parse_alive_key(key)
         except ValueError:
-            return self.rejects.refuse("alive", "bad_key", str(sample.key_expr)[:120])
+            return self.rejects.refuse("alive", "bad_key", key[:120])
         if role != keys.ROLE_ET:
             return
         with self._lock:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if not up:
                 self.alive_trainers.discard(node)
             elif len(self.alive_trainers) < self.cfg.limits.max_trainers:
                 self.alive_trainers.add(node)
             else:
                 self.rejects.refuse("alive", "too_many_trainers", node)
 
-    def on_query(self, query: zenoh.Query) -> None:
-        """Serves the newest global model on ducf/cloud/model and the open round on ducf/cloud/round."""
-        if str(query.key_expr) == keys.CLOUD_ROUND:
-            if self._round_payload is not None:
-                query.reply(keys.CLOUD_ROUND, self._round_payload)
-        else:
-            query.reply(keys.cloud_model(), encode(self.global_message(max(self.next_round - 1, 0))))
+    def newest_model(self) -> bytes:
+        """What a get on ducf/cloud/model answers: the newest global model (a get on ducf/cloud/round gets the open round)."""
+        return encode(self.global_message(max(self.next_round - 1, 0)))
 
     # ------------------------------------------------------------------ rounds
     def run(self) -> None:
-        s, fed = self.session, self.cfg.federation
+        s, fed = self.bus, self.cfg.federation
         handles = [
-            s.declare_subscriber(keys.cloud_update_all(), self.on_update),
-            s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_ET), self.on_alive, history=True),
-            s.declare_queryable(keys.cloud_model(), self.on_query),
-            s.declare_queryable(keys.CLOUD_ROUND, self.on_query),
+            s.subscribe(keys.cloud_update_all(), self.on_update),
+            s.watch(keys.alive_role(keys.ROLE_ET), self.on_alive),
+            s.serve(keys.cloud_model(), lambda _params: self.newest_model()),
+            s.serve(keys.CLOUD_ROUND, lambda _params: self._round_payload),
         ]
-        token = s.liveliness().declare_token(keys.alive(keys.ROLE_CA, "cloud"))
+        token = s.declare_token(keys.alive(keys.ROLE_CA, "cloud"))
         event(log, "aggregator_started", strategy=self.strategy.name, rounds=fed.rounds, run_id=self.run_id,
               resume_round=self.next_round, resumed_from_checkpoint=self.resumed_from)
         if self.resumed_from is not None:  # it may have been saved but not yet published when we stopped
-            s.put(keys.cloud_model(), encode(self.global_message(self.resumed_from)), congestion_control=zenoh.CongestionControl.BLOCK)
+            s.put(keys.cloud_model(), encode(self.global_message(self.resumed_from)))
         try:
             need = max(fed.expected_trainers, fed.quorum)
             if self.next_round < fed.rounds and not wait_until(lambda: len(self.alive_trainers) >= need, 1e9, self.stop):
@@ -186,9 +181,9 @@ class CloudAggregator:
                                           deadline_s=fed.round_deadline_s, strategy=self.strategy.name, global_version=self.version,
                                           state_features=self.cfg.state.features))
         self._round_payload = encode(msg)
-        self.session.put(keys.CLOUD_ROUND, self._round_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.CLOUD_ROUND, self._round_payload)
         event(log, "round_started", round=r, trainers=sorted(expected), deadline_s=fed.round_deadline_s)
-        started = time.monotonic()
+        started, started_at = time.monotonic(), time.time()
         all_in = lambda: expected <= set(self.results) and len(self.results) >= fed.quorum  # noqa: E731
         wait_until(all_in, fed.round_deadline_s, self.stop)
         with self._lock:
@@ -204,12 +199,12 @@ class CloudAggregator:
         self.version += 1
         save_checkpoint(fed.checkpoint_dir, Checkpoint(round=r, arrays=self.arrays, strategy=self.strategy.name,
                                                        version=self.version, extra={"run_id": self.run_id}))
-        self.session.put(keys.cloud_model(), encode(self.global_message(r)), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.cloud_model(), encode(self.global_message(r)))
         record = {"round": r, "version": self.version, "updates": len(results),
                   "intersections": [x.intersection for x in results], "gammas": [float(g) for g in gammas],
                   "train_loss": {x.intersection: x.train_loss for x in results},
                   "update_norms": {x: round(n, 4) for x, n in norms.items()}, "clipped": list(self.strategy.last_clipped),
-                  "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
+                  "started_at": round(started_at, 3), "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
         self.history.append(record)
         metrics.observe_round(record["seconds"])
         event(log, "round_aggregated", **record)

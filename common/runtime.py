@@ -259,7 +259,7 @@ def open_with_retry(cfg: DUCFConfig, stop: StopFlag, timeout_s: float | None, lo
                 waiting = True
 
 
-def serve_stats(session, daemon):
+def serve_stats(bus, daemon):
     """Answer gets on ``ducf/stats/{role}/{id}`` with the daemon's counters as JSON (``ducf status`` reads them).
 
     A selector ``?fields=a,b`` gets only those top-level keys: a viewer that polls every few seconds
@@ -269,23 +269,24 @@ def serve_stats(session, daemon):
     first = daemon.stats()
     key = keys.stats(first["role"], first.get("intersection") or "cloud")
 
-    def reply(query) -> None:
+    def answer(params: dict[str, str]) -> bytes | None:
         try:
             stats = daemon.stats()
-            fields = query.parameters.get("fields")
+            fields = params.get("fields")
             if fields:
                 wanted = set(fields.split(","))
                 stats = {k: v for k, v in stats.items() if k in wanted}
-            query.reply(key, json.dumps(stats, default=str).encode())
-        except Exception as exc:  # a callback must not raise into Zenoh; the stats are best effort
+            return json.dumps(stats, default=str).encode()
+        except Exception as exc:  # the stats are best effort
             logging.getLogger("ducf").debug("stats query failed: %s", exc)
+            return None
 
-    return session.declare_queryable(key, reply)
+    return bus.serve(key, answer)
 
 
 def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_timeout_s: float | None = None,
                metrics_at: tuple[str, int] | None = None) -> None:
-    """Open the Zenoh session, build the daemon, run it until done or signalled, write its stats; with
+    """Open the Zenoh session, build the daemon on its bus port (common/bus.py), run it until done or signalled, write its stats; with
     ``metrics_at`` (host, port) it serves Prometheus metrics there while it runs (common/metrics.py).
 
     Exit codes: :data:`EXIT_CODES` (0 done or stopped by a signal, 2 bad config, 3 no router in time,
@@ -296,6 +297,7 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     if os.environ.get("DUCF_DRY_RUN"):  # the command line and config are valid: stop before connecting
         event(logger, "dry_run", daemon=name)
         return
+    from common.bus import ZenohBus
     from common.health import clear_health_file, start_health_writer  # health writes with write_json below
 
     clear_health_file()
@@ -306,9 +308,10 @@ def run_daemon(name: str, cfg: DUCFConfig, build, stats: Path | None, connect_ti
     stats_queryable = None
     health = None
     try:
-        daemon = build(session, stop)
+        bus = ZenohBus(session)
+        daemon = build(bus, stop)
         stop.on_forced_exit = lambda: write_json(stats, final_stats(daemon))
-        stats_queryable = serve_stats(session, daemon)
+        stats_queryable = serve_stats(bus, daemon)
         health = start_health_writer(daemon.stats)
         if metrics_at is not None:
             from common import metrics
@@ -369,7 +372,7 @@ def serve(name: str, build, config, set_, connect, stats, connect_timeout, log_j
           metrics_at: tuple[str, int] | None = None) -> None:
     """A daemon command's whole body: logging, config, validation, then `run_daemon`.
 
-    `build(cfg, session, stop)` makes the daemon; `check()` validates command-line values (exit 2);
+    `build(cfg, bus, stop)` makes the daemon; `check()` validates command-line values (exit 2);
     `metrics_at` is (host, port) of its `/metrics`, or None (the default: no metrics served).
     """
     setup_logging(log_json, log_level)
@@ -387,7 +390,7 @@ ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="a model file 
 def intersection_daemon(name: str, summary: str, build, allow_zero_density: bool, model_key: str):
     """The typer command of a per-intersection daemon (`ducf vehicle`, `ducf trainer`).
 
-    `build(cfg, session, stop, intersection, density)` makes the daemon; everything else — options,
+    `build(cfg, bus, stop, intersection, density)` makes the daemon; everything else — options,
     logging, config, validation, the session and exit codes — is the same for both. ``--model FILE``
     sets the config value `model_key` (the model file the daemon starts from).
     """

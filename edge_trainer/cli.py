@@ -5,13 +5,13 @@ from __future__ import annotations
 from common.runtime import intersection_daemon
 
 
-def _build(cfg, session, stop, intersection: str, density: float):
+def _build(cfg, bus, stop, intersection: str, density: float):
     import torch
 
     from edge_trainer.daemon import EdgeTrainer
 
     torch.set_num_threads(1)  # B = 48 steps run 10–25× slower on two threads than on one here
-    return EdgeTrainer(cfg, session, intersection, density, stop)
+    return EdgeTrainer(cfg, bus, intersection, density, stop)
 
 
 trainer = intersection_daemon(

@@ -34,9 +34,9 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from common import keys, metrics
+from common.bus import Bus, Message, get_latest, payload_bytes
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
 from common.config import STRATEGY_NAMES, DUCFConfig
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
@@ -48,7 +48,6 @@ from common.signing import Signer
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
 from common.wire_limits import limits_from_config
-from common.zenoh_session import get_latest
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
@@ -62,10 +61,10 @@ KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in
 
 
 class EdgeTrainer:
-    def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
+    def __init__(self, cfg: DUCFConfig, bus: Bus, intersection: str, density: float, stop: StopFlag):
         if density <= 0:
             raise ValueError(f"density must be > 0, got {density}")
-        self.cfg, self.session, self.intersection, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
+        self.cfg, self.bus, self.intersection, self.density, self.stop = cfg, bus, keys.check_id(intersection), density, stop
         self.bounds = Bounds.from_config(cfg)
         self.shapes = expected_shapes(cfg.learning.hidden)
         self._experience_prefix = keys.experience_prefix(self.intersection)
@@ -121,20 +120,20 @@ class EdgeTrainer:
         self.trainer.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
         event(log, "model_loaded", path=str(path))
 
-    # ------------------------------------------------------------------ wire inputs (Zenoh threads)
-    def on_experience(self, sample: zenoh.Sample) -> None:
+    # ------------------------------------------------------------------ wire inputs (the bus's threads)
+    def on_experience(self, sample: Message) -> None:
         """One vehicle's experience record on its own key; its values are checked when the inbox is drained.
 
         The hot path: a key prefix test, one id check and a byte-level form check, no numpy per message.
         """
         metrics.received("experience")
-        key = str(sample.key_expr)
+        key = sample.key
         vid = key[len(self._experience_prefix):-len(_EXPERIENCE_LEAF)]
         if not (key.startswith(self._experience_prefix) and key.endswith(_EXPERIENCE_LEAF) and keys.is_id(vid)):
             return self.rejects.refuse("experience", "key_mismatch", key[:120])
         if len(sample.payload) > _MAX_SINGLE_BYTES:  # before copying it out of Zenoh's buffer
             return self.rejects.refuse("experience", "oversize", f"{len(sample.payload)} bytes")
-        payload = sample.payload.to_bytes()
+        payload = payload_bytes(sample.payload)
         if not (len(payload) == _RECORD_SIZE and payload[0] == EXPERIENCE_MARKER and payload[1] == self._wire_version):
             try:
                 decode_experiences(payload, self._features)
@@ -144,7 +143,7 @@ class EdgeTrainer:
             return self.rejects.refuse("experience", reason, detail)
         self.enqueue([vid], payload)
 
-    def on_experience_batch(self, sample: zenoh.Sample) -> None:
+    def on_experience_batch(self, sample: Message) -> None:
         payload = sample.payload  # its length is checked against the kind's cap before it is copied
         msg = self.rejects.decode(payload, ExperienceBatch, "experience_batch")
         if msg is None:
@@ -170,7 +169,7 @@ class EdgeTrainer:
         if full:
             self.rejects.refuse("experience", "inbox_full")
 
-    def on_clock(self, sample: zenoh.Sample) -> None:
+    def on_clock(self, sample: Message) -> None:
         msg = self.rejects.decode(sample.payload, Clock, "clock")
         if msg is None:
             return
@@ -230,7 +229,7 @@ class EdgeTrainer:
         if problem is not None:
             self.rejects.refuse("round_start", problem, f"round={msg.round}")
         if resend is not None:
-            self.session.put(keys.cloud_update(self.intersection), resend, congestion_control=zenoh.CongestionControl.BLOCK)
+            self.bus.put(keys.cloud_update(self.intersection), resend)
             self.updates_resent += 1
             event(log, "update_resent", round=msg.round)
 
@@ -278,8 +277,7 @@ class EdgeTrainer:
         self.publish_model()
         self.persist()
 
-    def on_aggregator_alive(self, sample: zenoh.Sample) -> None:
-        reachable = sample.kind == zenoh.SampleKind.PUT
+    def on_aggregator_alive(self, key: str, reachable: bool) -> None:
         if reachable:
             self._run_lookup_due = True
         if reachable and not self.cloud_reachable:
@@ -289,27 +287,21 @@ class EdgeTrainer:
                   last_round=self.last_round, in_round=self.round is not None)
         self.cloud_reachable = reachable
 
-    def on_model_query(self, query: zenoh.Query) -> None:
-        query.reply(keys.edge_model(self.intersection), self._model_payload)
-
-    def on_threshold_query(self, query: zenoh.Query) -> None:
-        if self._threshold_payload is not None:
-            query.reply(keys.edge_threshold(self.intersection), self._threshold_payload)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
-        s, x = self.session, self.intersection
+        s, x = self.bus, self.intersection
         handles = [
-            s.declare_subscriber(keys.experience_all(x), self.on_experience),
-            s.declare_subscriber(keys.experience_batch(x), self.on_experience_batch),
-            s.declare_subscriber(keys.edge_clock(x), self.on_clock),
-            s.declare_subscriber(keys.CLOUD_ROUND, lambda smp: self.on_round(smp.payload)),
-            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload)),
-            s.declare_queryable(keys.edge_model(x), self.on_model_query),
-            s.declare_queryable(keys.edge_threshold(x), self.on_threshold_query),
-            s.liveliness().declare_subscriber(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive, history=True),
+            s.subscribe(keys.experience_all(x), self.on_experience),
+            s.subscribe(keys.experience_batch(x), self.on_experience_batch),
+            s.subscribe(keys.edge_clock(x), self.on_clock),
+            s.subscribe(keys.CLOUD_ROUND, lambda m: self.on_round(m.payload)),
+            s.subscribe(keys.cloud_model(), lambda m: self.on_global(m.payload)),
+            s.serve(keys.edge_model(x), lambda _params: self._model_payload),
+            s.serve(keys.edge_threshold(x), lambda _params: self._threshold_payload),
+            s.watch(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive),
         ]
-        token = s.liveliness().declare_token(keys.alive(keys.ROLE_ET, x))
+        token = s.declare_token(keys.alive(keys.ROLE_ET, x))
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
               train_steps=self.trainer.step, last_round=self.last_round)
         self.look_up_run(timeout_s=2.0)
@@ -369,7 +361,7 @@ class EdgeTrainer:
         if not self._run_lookup_due or now - self._last_lookup < RUN_LOOKUP_EVERY_S:
             return
         self._run_lookup_due, self._last_lookup = False, now
-        payload = get_latest(self.session, keys.CLOUD_ROUND, timeout_s=timeout_s)
+        payload = get_latest(self.bus, keys.CLOUD_ROUND, timeout_s=timeout_s)
         if payload is not None:
             self.on_round(payload, looked_up=True)
 
@@ -450,7 +442,7 @@ class EdgeTrainer:
             state_features=self._features,
         ))
         payload = self._last_update = encode(msg)
-        self.session.put(keys.cloud_update(self.intersection), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.cloud_update(self.intersection), payload)
         record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
                   "train_steps_total": self.trainer.step, "bytes": len(payload)}
         self.updates_sent.append(record)
@@ -469,7 +461,7 @@ class EdgeTrainer:
     def publish_model(self) -> None:
         self.version += 1
         self._model_payload = self._model_message()
-        self.session.put(keys.edge_model(self.intersection), self._model_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.edge_model(self.intersection), self._model_payload)
 
     def publish_threshold(self) -> None:
         msg = Threshold(
@@ -480,7 +472,7 @@ class EdgeTrainer:
             train_steps=self.trainer.step,
         )
         self._threshold_payload = encode(msg)
-        self.session.put(keys.edge_threshold(self.intersection), self._threshold_payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.edge_threshold(self.intersection), self._threshold_payload)
 
     def persist(self) -> None:
         self.store.set_meta_many({"train_steps": self.trainer.step, "covered_sim_time": self.covered,

@@ -5,10 +5,10 @@ from __future__ import annotations
 from common.runtime import intersection_daemon
 
 
-def _build(cfg, session, stop, intersection: str, density: float):
+def _build(cfg, bus, stop, intersection: str, density: float):
     from vehicle_interactor.daemon import VehicleInteractor
 
-    return VehicleInteractor(cfg, session, intersection, density, stop)
+    return VehicleInteractor(cfg, bus, intersection, density, stop)
 
 
 vehicle = intersection_daemon(

@@ -23,9 +23,9 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
-import zenoh
 
 from common import keys
+from common.bus import Bus, get_latest
 from common.codec import RejectCounter, encode
 from common.config import DUCFConfig
 from common.messages import (EXPERIENCE_RECORD, SNAPSHOT_MAX_VEHICLES, SNAPSHOT_VEHICLE, STATE_DIM, Clock, EdgeMetrics, EdgeModel,
@@ -36,7 +36,6 @@ from common.runtime import StopFlag, event
 from common.signing import Signer
 from common.validation import Bounds, decode_model, edge_model_problem, global_model_problem, threshold_problem
 from common.wire_limits import limits_from_config
-from common.zenoh_session import get_latest
 from vehicle_interactor.selection import LastUploads, adaptive_keep, novelty, select_for_upload
 from vehicle_interactor.world import World
 
@@ -76,8 +75,8 @@ class UploadCounters:
 
 
 class VehicleInteractor:
-    def __init__(self, cfg: DUCFConfig, session: zenoh.Session, intersection: str, density: float, stop: StopFlag):
-        self.cfg, self.session, self.intersection, self.density, self.stop = cfg, session, keys.check_id(intersection), density, stop
+    def __init__(self, cfg: DUCFConfig, bus: Bus, intersection: str, density: float, stop: StopFlag):
+        self.cfg, self.bus, self.intersection, self.density, self.stop = cfg, bus, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log, limits_from_config(cfg))
         self.signer = Signer.from_config(cfg)  # verifies only: a vehicle signs nothing
         self.bounds = Bounds.from_config(cfg)
@@ -163,8 +162,8 @@ class VehicleInteractor:
         if taken:
             event(log, "global_model_received", round=msg.round, global_version=msg.version)
 
-    def on_trainer_alive(self, sample: zenoh.Sample) -> None:
-        self.trainer_alive = sample.kind == zenoh.SampleKind.PUT
+    def on_trainer_alive(self, key: str, up: bool) -> None:
+        self.trainer_alive = up
         if not self.trainer_alive:
             self._global_lookup_due = True
 
@@ -174,7 +173,7 @@ class VehicleInteractor:
         if self.trainer_alive or not self._global_lookup_due or now - self._last_global_lookup < 2.0:
             return
         self._last_global_lookup = now
-        payload = get_latest(self.session, keys.cloud_model(), timeout_s=0.5)
+        payload = get_latest(self.bus, keys.cloud_model(), timeout_s=0.5)
         if payload is not None:
             self._global_lookup_due = False
             self.on_global(payload)
@@ -197,16 +196,16 @@ class VehicleInteractor:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
-        s, x = self.session, self.intersection
+        s, x = self.bus, self.intersection
         subs = [
-            s.declare_subscriber(keys.edge_model(x), lambda smp: self.on_model(smp.payload)),
-            s.declare_subscriber(keys.edge_threshold(x), lambda smp: self.on_threshold(smp.payload)),
-            s.declare_subscriber(keys.cloud_model(), lambda smp: self.on_global(smp.payload)),
-            s.liveliness().declare_subscriber(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive, history=True),
+            s.subscribe(keys.edge_model(x), lambda m: self.on_model(m.payload)),
+            s.subscribe(keys.edge_threshold(x), lambda m: self.on_threshold(m.payload)),
+            s.subscribe(keys.cloud_model(), lambda m: self.on_global(m.payload)),
+            s.watch(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive),
         ]
-        token = s.liveliness().declare_token(keys.alive(keys.ROLE_VI, x))
-        # DROP, unlike every other put: a picture for a viewer is better lost than slowing the world down
-        self.snapshot_publisher = s.declare_publisher(keys.snapshot(x), congestion_control=zenoh.CongestionControl.DROP)
+        token = s.declare_token(keys.alive(keys.ROLE_VI, x))
+        # not reliable, unlike every other put: a picture for a viewer is better lost than slowing the world down
+        self.snapshot_publisher = s.publisher(keys.snapshot(x), reliable=False)
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:
@@ -266,7 +265,7 @@ class VehicleInteractor:
         """A picture of the vehicles, at most `vehicle.snapshot_hz` a wall-clock second and only while a subscriber
         matches the key (Zenoh's matching status): with nobody watching it costs a clock read a step."""
         self._next_snapshot = time.monotonic() + 1.0 / self.cfg.vehicle.snapshot_hz
-        if self.snapshot_publisher is None or not self.snapshot_publisher.matching_status.matching:
+        if self.snapshot_publisher is None or not self.snapshot_publisher.matched():
             return
         rows = world.snapshot(0)
         n = min(rows["lane"].size, SNAPSHOT_MAX_VEHICLES)  # the nearest vehicles first would need a sort; never reached
@@ -284,7 +283,7 @@ class VehicleInteractor:
     def publish_clock(self) -> None:
         totals = self.counters.totals()
         msg = Clock(run_id=self.run_id, intersection=self.intersection, sim_time=self.sim_clock, generated=totals["generated"], uploaded=totals["uploaded"])
-        self.session.put(keys.edge_clock(self.intersection), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.edge_clock(self.intersection), encode(msg))
 
     def wait_for_trainer(self) -> bool:
         """Flow control: hold until the trainer has announced itself, and while more than max_lead_s ahead
@@ -338,17 +337,16 @@ class VehicleInteractor:
         records = experience_records(exp.state[keep], exp.rule_action[keep], None if losses is None else losses[keep],
                                      self.sim_clock, version, self.cfg.state.features)
         sent = [v for v, k in zip(vids, keep) if k]
-        block = zenoh.CongestionControl.BLOCK
         if self.cfg.vehicle.batched:
             payload = encode(ExperienceBatch(intersection=self.intersection, vehicle_ids=sent, records=records.tobytes()))
-            self.session.put(keys.experience_batch(self.intersection), payload, congestion_control=block)
+            self.bus.put(keys.experience_batch(self.intersection), payload)
             share = len(payload) // len(sent)
             for vid in sent:
                 self.counters.add(vid, generated=1, uploaded=1, bytes_sent=share)
             return
         data, size, prefix = records.tobytes(), EXPERIENCE_RECORD.itemsize, keys.experience_prefix(self.intersection)
         for j, vid in enumerate(sent):  # vids are ours (e{episode}v{n}): the key needs no check per message
-            self.session.put(f"{prefix}{vid}/experience", data[j * size:(j + 1) * size], congestion_control=block)
+            self.bus.put(f"{prefix}{vid}/experience", data[j * size:(j + 1) * size])
             self.counters.add(vid, generated=1, uploaded=1, bytes_sent=size)
 
     def publish_metrics(self, episode: int, world: World) -> None:
@@ -363,7 +361,7 @@ class VehicleInteractor:
             **{k: m[k] for k in ("vehicles", "collided", "collision_ratio", "mean_velocity", "discomfort_sum", "discomfort_per_step", "waiting")},
             **totals,
         )
-        self.session.put(keys.edge_metrics(self.intersection), encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.bus.put(keys.edge_metrics(self.intersection), encode(msg))
         record = msg.model_dump(exclude={"schema_version", "kind"})
         self.episodes_done.append(record)
         event(log, "episode_done", **record)

@@ -32,6 +32,7 @@ def dashboard(
     """Serve a live web page of a DUCF deployment: intersections, rounds and losses, traffic, live nodes."""
     import uvicorn
 
+    from common.bus import ZenohBus
     from deploy.dashboard.feed import Feed
     from deploy.dashboard.server import make_app
 
@@ -40,7 +41,7 @@ def dashboard(
     feed = Feed(cfg, watch_experience=watch_experience)
     stop = StopFlag(install=False)  # uvicorn handles SIGINT/SIGTERM; this flag only ends the stats poller
     session = open_with_retry(cfg, stop, connect_timeout, log)
-    feed.attach(session)
+    feed.attach(ZenohBus(session))
 
     def poll() -> None:
         while not stop.wait(STATS_EVERY_S):

@@ -34,9 +34,8 @@ import threading
 import time
 from collections import OrderedDict, defaultdict, deque
 
-import zenoh
-
 from common import keys
+from common.bus import Bus, Message, payload_bytes
 from common.codec import RejectCounter
 from common.config import DUCFConfig
 from common.messages import EXPERIENCE_RECORD, SNAPSHOT_DRIVERS, Clock, EdgeMetrics, GlobalModel, LocalUpdate, RoundStart, Snapshot, Threshold
@@ -75,15 +74,15 @@ class Feed:
         self.snapshots = 0
         self.version = 0  # bumped on every change the page should see
         self._handles: list = []
-        self.session: zenoh.Session | None = None
+        self.bus: Bus | None = None
 
     # ------------------------------------------------------------------ wiring
-    def attach(self, session: zenoh.Session) -> None:
-        """Declare the subscriptions on `session` (see the module docstring for which and why)."""
-        self.session = session
+    def attach(self, bus: Bus) -> None:
+        """Declare the subscriptions on `bus` (see the module docstring for which and why)."""
+        self.bus = bus
         for key in _LIGHT_KEYS + (_EXPERIENCE_KEYS if self.watch_experience else ()):
-            self._handles.append(session.declare_subscriber(key, self.on_sample))
-        self._handles.append(session.liveliness().declare_subscriber(keys.ALIVE_ALL, self.on_alive, history=True))
+            self._handles.append(bus.subscribe(key, self.on_sample))
+        self._handles.append(bus.watch(keys.ALIVE_ALL, self.on_alive))
 
     def detach(self) -> None:
         for handle in self._handles:
@@ -92,16 +91,16 @@ class Feed:
 
     def poll_stats(self, timeout_s: float = 1.0) -> None:
         """Ask every daemon for its refusals (and versions), only the fields the page shows."""
-        if self.session is None:
+        if self.bus is None:
             return
         found: dict[str, dict[str, int]] = {}
-        for reply in self.session.get(f"{keys.STATS_ALL}?fields={STATS_FIELDS}", timeout=timeout_s):
-            if reply.ok is None or len(reply.ok.payload) > 1 << 16:
+        for reply in self.bus.get(f"{keys.STATS_ALL}?fields={STATS_FIELDS}", timeout_s):
+            if len(reply.payload) > 1 << 16:
                 continue
             try:
-                role, node = str(reply.ok.key_expr).split("/")[2:4]
+                role, node = reply.key.split("/")[2:4]
                 keys.check_id(role), keys.check_id(node)
-                stats = json.loads(reply.ok.payload.to_bytes())
+                stats = json.loads(payload_bytes(reply.payload))
                 refused = {str(k)[:80]: int(v) for k, v in stats.get("rejected", {}).items()}
             except (ValueError, AttributeError, TypeError):
                 self.rejects.refuse("stats", "bad_reply")
@@ -112,9 +111,9 @@ class Feed:
             self.daemon_refusals = found
             self.version += 1
 
-    # ------------------------------------------------------------------ callbacks (Zenoh threads)
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+    # ------------------------------------------------------------------ callbacks (the bus's threads)
+    def on_sample(self, sample: Message) -> None:
+        key = sample.key
         route = classify(key)
         if route is None:
             return
@@ -267,12 +266,11 @@ class Feed:
                 self.global_version, self.global_round = msg.version, msg.round
                 self.version += 1
 
-    def on_alive(self, sample: zenoh.Sample) -> None:
+    def on_alive(self, key: str, up: bool) -> None:
         try:
-            role, node = keys.parse_alive_key(sample.key_expr)
+            role, node = keys.parse_alive_key(key)
         except ValueError:
             return self.rejects.refuse("liveliness", "bad_key")
-        up = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             record = self.nodes.get((role, node))
             if record is None:

@@ -20,7 +20,8 @@ from deploy.wan import toxiproxy_of, uplink
 
 FILES = ["-f", "deploy/docker-compose.yml", "-f", "deploy/docker-compose.wan.yml"]
 SITES = {"A": 300, "B": 900, "C": 1500, "D": 2100}
-ROUNDS = 14  # ~8 s each: the cut (60 s) covers several, and rounds after the heal remain
+ROUNDS = 24  # 5-8 s each: the cut (60 s) covers up to a dozen, and several rounds after the heal remain
+REJOIN_S = 2.0  # after trainer-D sees the aggregator again, the aggregator sees trainer-D: the same link
 DEADLINE_S = 30.0
 CUT_S = 60.0
 UP_TIMEOUT_S = 1500
@@ -74,6 +75,9 @@ def test_a_site_cut_off_for_60_s_drives_on_rejoins_and_loses_no_experience(wan):
                   "trainer": wan.health_file("trainer-D"), "aggregator": wan.health_file("aggregator")}
     finally:
         api.set_enabled(uplink("D"), True)
+    healed_at = time.time()
+    back_at = wait_for(lambda: (lambda st: time.time() if st and st["cloud_reachable"] else None)(wan.health_file("trainer-D")), 60,
+                       "trainer-D to see the cloud again", poll_s=0.5)
     print(f"cut in round {cut_in_round}; before {before}; mid {mid}; at the heal: clock {during['clock']}, added {during['added']}")
     # cut off, site D drove on (on its last model) and stored its experience
     assert during["clock"] > mid["clock"] > before["clock"], "site D's vehicles stopped driving while cut off"
@@ -88,10 +92,11 @@ def test_a_site_cut_off_for_60_s_drives_on_rejoins_and_loses_no_experience(wan):
     agg = wan.health_file("aggregator")
     rounds = [r["round"] for r in agg["rounds"]]
     assert rounds == list(range(ROUNDS)), f"a round was counted twice or skipped: {rounds}"
-    # the healed site is back from the round after the one open at the heal, and no round waits for it
-    healed_in_round = during["aggregator"]["next_round"]
-    after_heal = [r for r in agg["rounds"] if r["round"] > healed_in_round]
-    assert after_heal, f"no round after the heal (round {healed_in_round}): raise ROUNDS"
+    # the healed site is in every round started once it is back (its token seen again), and no round waits for it
+    print(f"healed at {healed_at:.3f}, trainer-D saw the cloud again {back_at - healed_at:.1f} s later; rounds "
+          f"{[(r['round'], round(r['started_at'] - healed_at, 1), r['seconds'], sorted(r['intersections'])) for r in agg['rounds']]}")
+    after_heal = [r for r in agg["rounds"] if r["started_at"] > back_at + REJOIN_S]
+    assert len(after_heal) >= 2, f"{len(after_heal)} rounds after site D was back: raise ROUNDS"
     assert all("D" in r["intersections"] and r["seconds"] < DEADLINE_S for r in after_heal), after_heal
     # no experience lost at the site: what D's vehicles uploaded, D's trainer stored (its vehicles wait for the
     # next round now, so the counts stand still)

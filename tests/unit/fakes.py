@@ -1,6 +1,8 @@
-"""Stand-ins for a Zenoh session and samples, so a daemon's callbacks run without a router."""
+"""Stand-ins for a bus (common/bus.py) and its messages, so a daemon's callbacks run without a router."""
 
 from __future__ import annotations
+
+from common.bus import Message
 
 
 class FakeSession:
@@ -20,13 +22,16 @@ class FakePayload:
     def to_bytes(self) -> bytes:
         return self.data
 
+    def __bytes__(self) -> bytes:
+        return self.data
+
     def __len__(self) -> int:  # zenoh.ZBytes has a length too: receivers check it before copying
         return len(self.data)
 
 
-class FakeSample:
-    def __init__(self, key: str, data: bytes) -> None:
-        self.key_expr, self.payload = key, FakePayload(data)
+def FakeSample(key: str, data: bytes) -> Message:  # noqa: N802 (it stands for a message class)
+    """What the bus hands a subscriber, with a payload that is not ``bytes`` (as Zenoh's ZBytes is not)."""
+    return Message(key, FakePayload(data))
 
 
 class LengthOnlyPayload:
@@ -40,3 +45,5 @@ class LengthOnlyPayload:
 
     def to_bytes(self) -> bytes:
         raise AssertionError("an oversized payload was copied before its length was checked")
+
+    __bytes__ = to_bytes

@@ -33,7 +33,7 @@ def pass_time(et: EdgeTrainer, wall_s: float) -> None:
 
 def test_a_reachable_cloud_holds_the_vehicles_as_before(tmp_path):
     et, session = trainer(tmp_path)
-    et.on_aggregator_alive(Alive(True))
+    et.on_aggregator_alive(*Alive(True))
     et.clock = 30.0
     pass_time(et, 0.5)
     assert et.covered == 0.0 and et.cut_off_sim_s == 0.0 and announced_trained_times(session) == []
@@ -41,8 +41,8 @@ def test_a_reachable_cloud_holds_the_vehicles_as_before(tmp_path):
 
 def test_cut_off_the_trained_time_follows_the_clock_at_most_at_wall_clock_pace(tmp_path):
     et, session = trainer(tmp_path)
-    et.on_aggregator_alive(Alive(True))
-    et.on_aggregator_alive(Alive(False))
+    et.on_aggregator_alive(*Alive(True))
+    et.on_aggregator_alive(*Alive(False))
     assert not et.cloud_reachable
     steps_before = et.trainer.step
     et.clock = 30.0
@@ -62,13 +62,13 @@ def test_cut_off_the_trained_time_follows_the_clock_at_most_at_wall_clock_pace(t
 
 def test_cut_off_a_round_in_progress_is_not_skipped_and_the_return_asks_for_the_open_round(tmp_path):
     et, _ = trainer(tmp_path)
-    et.on_aggregator_alive(Alive(False))
+    et.on_aggregator_alive(*Alive(False))
     et.round = object()  # training a round: its budget comes from the clock as before
     et.clock = 30.0
     pass_time(et, 0.5)
     assert et.covered == 0.0
     et._run_lookup_due = False
-    et.on_aggregator_alive(Alive(True))
+    et.on_aggregator_alive(*Alive(True))
     assert et.cloud_reachable and et._run_lookup_due
 
 
@@ -95,14 +95,14 @@ def updates_put(session: FakeSession) -> list[bytes]:
 def test_back_from_a_cut_the_update_of_the_round_the_aggregator_still_waits_for_is_sent_again(tmp_path):
     et, session = trainer(tmp_path)
     et._last_update = b"the update of round 4"
-    et.on_aggregator_alive(Alive(True))  # the aggregator appears after the update was sent (into nowhere)
+    et.on_aggregator_alive(*Alive(True))  # the aggregator appears after the update was sent (into nowhere)
     et.on_round(round_start(4), looked_up=True)
     assert updates_put(session) == [b"the update of round 4"]
     session.puts.clear()
     et.on_round(round_start(4), looked_up=True)  # the aggregator still waiting, with no cut in between: no resend
     assert updates_put(session) == []
-    et.on_aggregator_alive(Alive(False))
-    et.on_aggregator_alive(Alive(True))
+    et.on_aggregator_alive(*Alive(False))
+    et.on_aggregator_alive(*Alive(True))
     et.on_round(round_start(4), looked_up=True)
     et.on_round(round_start(4), looked_up=True)
     assert updates_put(session) == [b"the update of round 4"] and et.updates_resent == 2
@@ -112,8 +112,8 @@ def test_back_from_a_cut_the_update_of_the_round_the_aggregator_still_waits_for_
 def test_back_from_a_cut_a_newer_open_round_is_joined_not_answered_with_the_old_update(tmp_path):
     et, session = trainer(tmp_path)
     et._last_update = b"the update of round 4"
-    et.on_aggregator_alive(Alive(False))
-    et.on_aggregator_alive(Alive(True))
+    et.on_aggregator_alive(*Alive(False))
+    et.on_aggregator_alive(*Alive(True))
     et.on_round(round_start(6), looked_up=True)
     assert updates_put(session) == [] and et.pending_round.round == 6
 

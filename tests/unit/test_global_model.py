@@ -16,11 +16,8 @@ from tests.unit.fakes import FakeSession
 RUN = "0123456789abcdef"
 
 
-class Alive:
-    def __init__(self, put: bool) -> None:
-        import zenoh
-
-        self.kind = zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE
+def Alive(up: bool) -> tuple[str, bool]:  # noqa: N802 (what a liveliness watcher is called with)
+    return "ducf/alive/et/A", up
 
 
 def cfg(tmp_path, **sets):
@@ -43,10 +40,10 @@ def edge_model(version: int, global_version: int, seed: int = 1) -> bytes:
 
 def test_vehicle_drives_the_global_model_only_while_no_trainer_is_alive(tmp_path):
     vi = VehicleInteractor(cfg(tmp_path), FakeSession(), "A", 300.0, StopFlag(install=False))
-    vi.on_trainer_alive(Alive(True))
+    vi.on_trainer_alive(*Alive(True))
     vi.on_global(global_model(3))
     assert vi.policy is None  # the trainer passes it on
-    vi.on_trainer_alive(Alive(False))
+    vi.on_trainer_alive(*Alive(False))
     vi.on_global(global_model(3))
     assert (vi.model_source, vi.global_version) == ("global", 3)
     vi.on_global(global_model(2))

@@ -90,11 +90,8 @@ def test_long_ids_are_refused_in_messages_and_on_keys(tmp_path):
 def test_key_chunks_that_are_no_id_are_counted_by_the_aggregator(tmp_path):
     ca = CloudAggregator(config(tmp_path), FakeSession(), StopFlag(install=False))
 
-    class Alive(FakeSample):
-        kind = zenoh.SampleKind.PUT
-
     ca.on_update(FakeSample("ducf/cloud/update/a.b", b"x"))
-    ca.on_alive(Alive("ducf/alive/trainer/" + "t" * 100, b""))
+    ca.on_alive("ducf/alive/trainer/" + "t" * 100, True)
     assert ca.rejects.snapshot() == {"alive:bad_key": 1, "local_update:bad_key": 1}
     assert not ca.alive_trainers
 

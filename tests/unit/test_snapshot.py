@@ -140,11 +140,14 @@ def test_whatever_arrives_the_feed_keeps_only_plausible_bounded_snapshots(edits,
 
 
 class FakePublisher:
-    """A publisher whose matching status the test sets (zenoh's says whether any subscriber matches)."""
+    """A publisher whose matching status the test sets (the bus's says whether any subscriber matches)."""
 
     def __init__(self, matching: bool) -> None:
-        self.matching_status = type("Status", (), {"matching": matching})()
+        self.matching = matching
         self.sent: list[bytes] = []
+
+    def matched(self) -> bool:
+        return self.matching
 
     def put(self, payload) -> None:
         self.sent.append(payload)
@@ -173,20 +176,14 @@ def test_the_vehicle_interactor_sends_snapshots_only_while_someone_subscribes():
     assert sorted(msg.rows()["vehicle_id"].tolist()) == sorted(world.snapshot()["vehicle_id"].tolist())
 
 
-class AliveSample:
-    def __init__(self, key: str, up: bool) -> None:
-        import zenoh
-
-        self.key_expr, self.kind = key, zenoh.SampleKind.PUT if up else zenoh.SampleKind.DELETE
-
 
 def test_the_feed_counts_a_token_that_comes_back_as_a_restart():
     feed = Feed(DUCFConfig(), max_nodes=2)
     for up in (True, False, True, False, True):
-        feed.on_alive(AliveSample(keys.alive("trainer", "A"), up))
-    feed.on_alive(AliveSample(keys.alive("vehicle", "A"), True))
-    feed.on_alive(AliveSample(keys.alive("vehicle", "B"), True))  # over max_nodes
-    feed.on_alive(AliveSample("ducf/alive/trainer/a*b", True))
+        feed.on_alive(keys.alive("trainer", "A"), up)
+    feed.on_alive(keys.alive("vehicle", "A"), True)
+    feed.on_alive(keys.alive("vehicle", "B"), True)  # over max_nodes
+    feed.on_alive("ducf/alive/trainer/a*b", True)
     state = feed.state()
     assert [(n["role"], n["id"], n["alive"], n["restarts"]) for n in state["nodes"]] == [("trainer", "A", True, 2),
                                                                                         ("vehicle", "A", True, 0)]

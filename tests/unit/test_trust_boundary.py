@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from cloud_aggregator.daemon import CloudAggregator
 from common import keys
+from common.bus import Message
 from common.codec import encode, weights_to_wire
 from common.config import load_config
 from common.messages import EXPERIENCE_RECORD, Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
@@ -241,10 +242,7 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
     ca = CloudAggregator(cfg, FakeSession(), StopFlag(install=False))
     trainer.run_id, trainer.last_round = RUN, 0
     ca.open_round, ca.alive_trainers = 0, {"A"}
-
-    class Sample:
-        def __init__(self, key, payload):
-            self.key_expr, self.payload = key, payload
+    Sample = Message  # noqa: N806 (what the bus hands a subscriber, the payload left as the attack made it)
 
     limits = limits_from_config(cfg)
     single = 64 * EXPERIENCE_RECORD.itemsize  # what a vehicle key may carry before it is refused unread
