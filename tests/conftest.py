@@ -21,6 +21,15 @@ def compiled_kernels():
     World(load_config(), [2100.0], engine="compiled").run(3.0)
 
 
+def pytest_collection_modifyitems(config, items):
+    """A Docker test is a slow test too: `-m "not slow"` is the quick suite (unit tests, the in-memory
+    federation and the process tests on loopback), and the compose, WAN and Swarm runs (15–25 minutes)
+    come with the full suite, as in CI."""
+    for item in items:
+        if item.get_closest_marker("docker") is not None and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     """Keep each phase's report on the test item (``item.rep_call``), so a fixture can see in its teardown
