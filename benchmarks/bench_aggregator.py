@@ -18,8 +18,9 @@ For each N, in one run on this machine:
    * updates/s = N / latency, the aggregator's peak resident memory (VmHWM) and the updates it refused
      (0 unless the synthetic ones look dishonest).
 2. The aggregator logs no pure aggregation time, so ``make_strategy(s).aggregate_fit`` is timed here, in
-   process, on N synthetic models of the policy's real shapes for s = density, median, trimmed_mean,
-   beside the N update norms the daemon computes for its log every round (median of ``--repeats``).
+   process, on N synthetic models of the policy's real shapes for s = density, median, trimmed_mean
+   (its outcome includes the N update norms of the round's record), beside those N norms alone (median
+   of ``--repeats``).
 
 ``--quick`` (N = 4 and 16, 2 rounds, 2 repeats) is a smoke run that tests/integration/test_benchmarks_quick.py
 runs, not a measurement.
@@ -170,7 +171,8 @@ def measure(n: int, rounds: int, strategy: str, timeout_s: float) -> dict:
 
 
 def time_aggregation(n: int, repeats: int) -> dict:
-    """Median seconds of aggregate_fit per strategy, and of the N update norms, on N models of the real shapes."""
+    """Median seconds of aggregate_fit per strategy (norms included), and of the N update norms alone, on N
+    models of the real shapes."""
     cfg = load_config(None)
     global_arrays = initial_arrays(cfg.learning.seed, cfg.learning.hidden)
     results = SyntheticTrainers(n, cfg.learning.hidden, cfg.federation.local_steps).fit_results(global_arrays)

@@ -34,7 +34,7 @@ from common.signing import Signer
 from common.validation import Bounds, decode_model, local_update_problem
 from common.wire_limits import limits_from_config
 from cloud_aggregator.checkpoint import Checkpoint, load_latest_checkpoint, save_checkpoint
-from cloud_aggregator.strategies import FitResult, make_strategy, update_norm
+from cloud_aggregator.strategies import FitResult, make_strategy
 
 log = logging.getLogger("ducf.aggregator")
 
@@ -193,17 +193,16 @@ class CloudAggregator:
         if len(results) < fed.quorum:
             event(log, "quorum_missed", logging.WARNING, round=r, updates=len(results), quorum=fed.quorum)
             return False
-        gammas = self.strategy.weights(results)
-        norms = {x.intersection: update_norm(self.arrays, x.arrays) for x in results}
-        self.arrays = self.strategy.aggregate_fit(self.arrays, results, fed.server_lr)
+        outcome = self.strategy.aggregate_fit(self.arrays, results, fed.server_lr)
+        self.arrays = outcome.arrays
         self.version += 1
         save_checkpoint(fed.checkpoint_dir, Checkpoint(round=r, arrays=self.arrays, strategy=self.strategy.name,
                                                        version=self.version, extra={"run_id": self.run_id}))
         self.bus.put(keys.cloud_model(), encode(self.global_message(r)))
         record = {"round": r, "version": self.version, "updates": len(results),
-                  "intersections": [x.intersection for x in results], "gammas": [float(g) for g in gammas],
+                  "intersections": [x.intersection for x in results], "gammas": list(outcome.gammas),
                   "train_loss": {x.intersection: x.train_loss for x in results},
-                  "update_norms": {x: round(n, 4) for x, n in norms.items()}, "clipped": list(self.strategy.last_clipped),
+                  "update_norms": {x: round(n, 4) for x, n in outcome.update_norms.items()}, "clipped": list(outcome.clipped),
                   "started_at": round(started_at, 3), "seconds": round(time.monotonic() - started, 3), "refused_updates": self.refused_updates()}
         self.history.append(record)
         metrics.observe_round(record["seconds"])

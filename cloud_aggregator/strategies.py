@@ -39,6 +39,17 @@ class FitResult:
     train_loss: float
 
 
+@dataclass(frozen=True)
+class FitOutcome:
+    """What :meth:`Strategy.aggregate_fit` made of a round: the new global model w_{r+1} and what the round's
+    record shows of how (γₙ in the results' order, each ‖wₙ − w_r‖₂ before any clipping, who was clipped)."""
+
+    arrays: dict[str, np.ndarray]
+    gammas: tuple[float, ...]
+    update_norms: dict[str, float]
+    clipped: tuple[str, ...]
+
+
 def _check_like(reference: Arrays, other: Arrays, what: str) -> None:
     """ValueError unless ``other`` has exactly the names and shapes of ``reference`` and finite values."""
     if set(other) != set(reference):
@@ -168,8 +179,8 @@ class Strategy:
     and robust ones :meth:`target` as well.
 
     With ``update_norm_bound`` set, every local model is first clipped to that L2 distance of the global
-    model (:func:`clip_updates`); :attr:`last_clipped` names the intersections the last
-    :meth:`aggregate_fit` clipped, for the aggregator to log.
+    model (:func:`clip_updates`). A strategy keeps no state between rounds: :meth:`aggregate_fit` returns
+    what it computed (a :class:`FitOutcome`), so one strategy object can serve any caller in any order.
     """
 
     name: str = ""
@@ -177,7 +188,6 @@ class Strategy:
     def __init__(self, update_norm_bound: float | None = None) -> None:
         _check_norm_bound(update_norm_bound)
         self.update_norm_bound = update_norm_bound
-        self.last_clipped: list[str] = []
 
     def raw_weights(self, results: Sequence[FitResult]) -> np.ndarray:
         raise NotImplementedError
@@ -191,16 +201,17 @@ class Strategy:
             raise ValueError(f"more than one result per intersection: {sorted(names)}")
         return normalize(self.raw_weights(results))
 
-    def aggregate_fit(self, global_arrays: Arrays, results: Sequence[FitResult],
-                      server_lr: float) -> dict[str, np.ndarray]:
-        """The next global model: a server step from ``global_arrays`` towards :meth:`target` of the
-        (clipped, when a norm bound is set) local models."""
+    def aggregate_fit(self, global_arrays: Arrays, results: Sequence[FitResult], server_lr: float) -> FitOutcome:
+        """The next global model — Eq. 6's server step from ``global_arrays`` towards :meth:`target` of the
+        (clipped, when a norm bound is set) local models — with the γₙ, norms and clips that made it."""
         gamma = self.weights(results)
+        norms = {r.intersection: update_norm(global_arrays, r.arrays) for r in results}
         local, clipped = [r.arrays for r in results], [False] * len(results)
         if self.update_norm_bound is not None:
             local, clipped = clip_updates(global_arrays, local, self.update_norm_bound)
-        self.last_clipped = [r.intersection for r, c in zip(results, clipped) if c]
-        return server_step(global_arrays, self.target(local, gamma), server_lr)
+        return FitOutcome(arrays=server_step(global_arrays, self.target(local, gamma), server_lr),
+                          gammas=tuple(float(g) for g in gamma), update_norms=norms,
+                          clipped=tuple(r.intersection for r, c in zip(results, clipped) if c))
 
     def target(self, arrays_list: Sequence[Arrays], gamma: np.ndarray) -> dict[str, np.ndarray]:
         """Where the server step heads: Σₙ γₙ wₙ."""

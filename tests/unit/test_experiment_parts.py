@@ -65,9 +65,9 @@ def test_one_trainer_aggregate_is_the_local_model_only_with_server_lr_1(strategy
     the default η = 0.9 pulls it 10 % back towards the previous global model."""
     start, local = initial_arrays(0), initial_arrays(1)
     only = [FitResult("A", local, density=300.0, samples=5000, train_loss=0.01)]
-    same = strategy.aggregate_fit(start, only, server_lr=1.0)
+    same = strategy.aggregate_fit(start, only, server_lr=1.0).arrays
     assert all(np.array_equal(same[n], local[n]) for n in local)
-    pulled = strategy.aggregate_fit(start, only, server_lr=0.9)
+    pulled = strategy.aggregate_fit(start, only, server_lr=0.9).arrays
     assert not np.array_equal(pulled["fc1.weight"], local["fc1.weight"])
     np.testing.assert_allclose(pulled["fc1.weight"], 0.1 * start["fc1.weight"] + 0.9 * local["fc1.weight"], rtol=1e-5, atol=1e-7)
 

@@ -13,7 +13,7 @@ from hypothesis.extra import numpy as hnp
 
 from cloud_aggregator.strategies import (
     STRATEGIES, DensityStrategy, FitResult, MedianStrategy, SamplesStrategy, TrimmedMeanStrategy, UniformStrategy,
-    clip_updates, coordinate_median, make_strategy, server_step, trimmed_mean, weighted_average,
+    clip_updates, coordinate_median, make_strategy, server_step, trimmed_mean, update_norm, weighted_average,
 )
 from common.config import ConfigError, FederationParams, load_config
 from common.policy import initial_arrays
@@ -44,13 +44,16 @@ def test_aggregate_fit_is_the_hand_computed_server_step():
     res, start = results(), initial_arrays(99)
     gamma = np.array([1, 3, 5, 7]) / 16
     for eta in (0.9, 1.0):
-        new = DensityStrategy().aggregate_fit(start, res, server_lr=eta)
+        outcome = DensityStrategy().aggregate_fit(start, res, server_lr=eta)
+        new = outcome.arrays
+        np.testing.assert_allclose(outcome.gammas, gamma, rtol=0, atol=1e-15)  # the γₙ it used, in the results' order
+        assert outcome.update_norms == {r.intersection: update_norm(start, r.arrays) for r in res} and outcome.clipped == ()
         for name, w in start.items():
             target = sum(g * r.arrays[name].astype(np.float64) for g, r in zip(gamma, res))
             expected = w + eta * (target - w)
             np.testing.assert_allclose(new[name], expected, rtol=1e-6, atol=1e-7)
             assert new[name].dtype == np.float32 and new[name].shape == w.shape
-    plain = UniformStrategy().aggregate_fit(start, res, server_lr=1.0)
+    plain = UniformStrategy().aggregate_fit(start, res, server_lr=1.0).arrays
     for name, value in weighted_average([r.arrays for r in res], [1, 1, 1, 1]).items():
         np.testing.assert_array_equal(plain[name], value)  # η = 1: plain weighted averaging, exactly
 
@@ -158,10 +161,11 @@ def test_robust_strategies_take_the_server_step():
     for name, target in (("median", {"w": [3, 20], "b": [4]}), ("trimmed_mean", {"w": [4, 22], "b": [3]})):
         strategy = make_strategy(name)
         np.testing.assert_array_equal(strategy.weights(as_results(FIVE)), np.full(5, 0.2))  # logged γ: 1/N
-        assert_model(strategy.aggregate_fit(start, as_results(FIVE), server_lr=1.0), target)
+        outcome = strategy.aggregate_fit(start, as_results(FIVE), server_lr=1.0)
+        assert_model(outcome.arrays, target)
+        assert outcome.gammas == (0.2,) * 5 and outcome.clipped == ()
         half = {n: [s + 0.5 * (t - s) for s, t in zip(start[n], v)] for n, v in target.items()}
-        assert_model(strategy.aggregate_fit(start, as_results(FIVE), server_lr=0.5), half)
-        assert strategy.last_clipped == []
+        assert_model(strategy.aggregate_fit(start, as_results(FIVE), server_lr=0.5).arrays, half)
     assert make_strategy("trimmed_mean", trim_fraction=0.4).trim_fraction == 0.4
 
 
@@ -185,13 +189,16 @@ def test_norm_bound_composes_with_density_weights():
     strategy = make_strategy("density", update_norm_bound=2.0)
     np.testing.assert_allclose(strategy.weights(res), [0.25, 0.75])
     # γ = 1/4, 3/4 of the clipped models (1.2, 0 | 1.6) and (0.6, 0 | 0.8)
-    assert_model(strategy.aggregate_fit(start, res, server_lr=1.0), {"w": [0.75, 0], "b": [1.0]})
-    assert strategy.last_clipped == ["A"]
-    assert_model(strategy.aggregate_fit(start, res, server_lr=0.5), {"w": [0.375, 0], "b": [0.5]})
-    assert_model(make_strategy("density").aggregate_fit(start, res, 1.0), {"w": [1.95, 0], "b": [2.6]})  # unbounded
-    loose = make_strategy("median", update_norm_bound=100.0)
-    loose.aggregate_fit(start, res, 1.0)
-    assert loose.last_clipped == []
+    bounded = strategy.aggregate_fit(start, res, server_lr=1.0)
+    assert_model(bounded.arrays, {"w": [0.75, 0], "b": [1.0]})
+    assert bounded.clipped == ("A",)
+    assert bounded.update_norms == pytest.approx({"A": 10.0, "B": 1.0})  # the norms before clipping
+    assert_model(strategy.aggregate_fit(start, res, server_lr=0.5).arrays, {"w": [0.375, 0], "b": [0.5]})
+    assert_model(make_strategy("density").aggregate_fit(start, res, 1.0).arrays, {"w": [1.95, 0], "b": [2.6]})  # unbounded
+    assert make_strategy("median", update_norm_bound=100.0).aggregate_fit(start, res, 1.0).clipped == ()
+    # a strategy keeps nothing between rounds: the same call gives the same outcome after another one
+    again = strategy.aggregate_fit(start, res, server_lr=1.0)
+    assert again.clipped == bounded.clipped and again.gammas == bounded.gammas
 
 
 def test_config_strategies_and_keys_build_a_strategy():
@@ -265,19 +272,17 @@ def test_one_outlier_moves_the_robust_targets_only_within_the_honest_spread(magn
     start = {"w": honest_mean.astype(np.float32)}
 
     def distance(strategy) -> float:
-        return float(np.abs(strategy.aggregate_fit(start, res, 1.0)["w"] - honest_mean).max())
+        return float(np.abs(strategy.aggregate_fit(start, res, 1.0).arrays["w"] - honest_mean).max())
 
     for robust in (MedianStrategy(), TrimmedMeanStrategy(0.2)):
         assert distance(robust) <= 1.0 + 1e-5  # between honest values, coordinate by coordinate
     assert distance(DensityStrategy()) > 5.0  # γ = 7/12 on the outlier, |outlier − mean| ≥ 9
     bounded = DensityStrategy(update_norm_bound=2.0)  # ≥ every honest model's L2 distance (≤ √4 · 1)
     assert distance(bounded) <= 2.0 + 1e-5
-    assert bounded.last_clipped == ["x5"]
+    assert bounded.aggregate_fit(start, res, 1.0).clipped == ("x5",)
 
 
 def test_update_norm_by_hand():
-    from cloud_aggregator.strategies import update_norm
-
     w = {"a": np.zeros(2), "b": np.ones(1)}
     assert update_norm(w, {"a": np.array([3.0, 0.0]), "b": np.array([5.0])}) == pytest.approx(5.0)  # √(9 + 16)
     with pytest.raises(ValueError, match="shape"):

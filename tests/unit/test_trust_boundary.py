@@ -181,7 +181,7 @@ def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, upd
         assert all(np.isfinite(a).all() and np.abs(a).max() <= b.max_weight_abs for a in result.arrays.values())
     if ca.results:
         out = ca.strategy.aggregate_fit(ca.arrays, list(ca.results.values()), ca.cfg.federation.server_lr)
-        assert all(np.isfinite(a).all() for a in out.values())
+        assert all(np.isfinite(a).all() for a in out.arrays.values())
 
 
 # ------------------------------------------------------------------------------ vehicle interactor
