@@ -33,7 +33,7 @@ from common.config import load_config  # noqa: E402
 from common.runtime import StopFlag  # noqa: E402
 from common.zenoh_session import embedded_router, free_tcp_port, open_session  # noqa: E402
 from vehicle_interactor.daemon import VehicleInteractor  # noqa: E402
-from vehicle_interactor.world import StepExperience, World  # noqa: E402
+from vehicle_interactor import StepExperience, World  # noqa: E402
 
 TICK_S = 0.1
 

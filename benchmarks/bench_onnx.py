@@ -62,7 +62,7 @@ def main() -> None:
     from common.model_file import write_model_file
     from common.policy import NumpyPolicy, initial_arrays
     from deploy.export import INPUT, export_onnx, model_file_arrays
-    from vehicle_interactor.world import World
+    from vehicle_interactor import World
 
     with tempfile.TemporaryDirectory() as tmp:
         model = args.model

@@ -50,7 +50,7 @@ def make_world(density: float, seed: int, batch: int, engine: str = "compiled"):
     """A World of ``batch`` intersections at ``density`` veh/h per approach (imported lazily so that
     ``--sumo-only`` works before vehicle_interactor/world.py exists)."""
     from common.config import load_config
-    from vehicle_interactor.world import World
+    from vehicle_interactor import World
 
     cfg = load_config()
     return World(cfg, densities=[float(density)] * batch, seed=seed, engine=engine), cfg.world.dt

@@ -100,7 +100,7 @@ def fetch_global_model(out: Path) -> Path:
 def driving(model: Path, seconds: float, seeds: int) -> dict:
     from common.config import load_config
     from common.model_file import read_model_file
-    from vehicle_interactor.evaluation import evaluate
+    from vehicle_interactor import evaluate
 
     rows = evaluate(load_config(None, {}), read_model_file(model), list(DENSITIES.values()), seconds, seeds, ("model",))
     vehicles = sum(r["vehicles"] for r in rows)

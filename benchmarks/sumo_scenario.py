@@ -38,8 +38,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # vehicle_interactor, when DUCF is not pip-installed
 
-from vehicle_interactor.sumo_network import APPROACHES, NetworkSpec, sumo_tool  # noqa: E402
-from vehicle_interactor.sumo_network import build_network as _build_network  # noqa: E402
+from vehicle_interactor import APPROACHES, NetworkSpec, sumo_tool  # noqa: E402
+from vehicle_interactor import build_network as _build_network  # noqa: E402
 
 # --- the scenario's constants (mirroring common/config.py's WorldParams defaults) -----------------
 APPROACH_LENGTH = 150.0  # m, entry to junction centre

@@ -182,7 +182,7 @@ def eval_(
     """Evaluate a model file: collisions, velocity and discomfort per density and mode, on held-out seeds."""
     from common.codec import CodecError
     from common.model_file import read_model_message
-    from vehicle_interactor.evaluation import EVAL_MODES, evaluate
+    from vehicle_interactor import EVAL_MODES, check_backend, evaluate
 
     setup_logging(False, "WARNING")
     cfg = daemon_config(config, set_, None)
@@ -206,8 +206,6 @@ def eval_(
         fail(f"--modes must be among {', '.join(EVAL_MODES)}, got {modes!r}")
     if seeds < 1 or not seconds > 0:
         fail("--seeds must be ≥ 1 and --seconds > 0")
-    from vehicle_interactor.sumo_backend import check_backend
-
     check_backend(backend)
     try:
         rows = evaluate(cfg, weights, wanted, seconds, seeds, chosen, backend=backend)

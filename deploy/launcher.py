@@ -224,7 +224,7 @@ def completed_rounds(records: list[dict], last_checkpointed: int | None) -> list
 def final_global_model(checkpoint_dir: Path, cfg) -> GlobalModel | None:
     """The run's result: the aggregator's newest usable checkpoint as a GlobalModel message (None: no round
     was aggregated). What the watcher saw on the wire is traffic accounting only."""
-    from cloud_aggregator.checkpoint import load_latest_checkpoint
+    from cloud_aggregator import load_latest_checkpoint
     from common.codec import weights_to_wire
     from common.policy import expected_shapes
 
@@ -338,7 +338,7 @@ def run_up(
     endpoint = network.cloud.endpoint
     watcher = (watcher or TrafficWatcher(keep_payloads=keep_payloads)).limit(
         cfg.federation.rounds, [x for x, _ in intersections], expected_shapes(cfg.learning.hidden),
-        Bounds.from_config(cfg), out / "aggregator" / "run_id")
+        Bounds.from_config(cfg), out / "aggregator")
     started = time.monotonic()
     with open_network(network, watcher) as net:
         procs = Processes(out, endpoint, sets, config, on_start=on_tier_start)
@@ -396,7 +396,7 @@ def run_up(
     if final is not None:
         summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
-            from vehicle_interactor.evaluation import evaluate
+            from vehicle_interactor import evaluate
 
             densities = evaluate_densities or [d for _, d in intersections]
             summary["evaluation"] = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import zenoh
 
+from cloud_aggregator import read_run_id
 from common import keys
 from common.codec import RejectCounter, check_shapes, wire_to_arrays
 from common.messages import EdgeMetrics, GlobalModel, LocalUpdate, RoundStart
@@ -101,7 +102,7 @@ class TrafficWatcher:
     keep_payloads: bool = False
     rounds: int | None = None
     bounds: Bounds | None = None  # with it, models and metrics must pass common.validation
-    run_id_file: Path | None = None  # with it, models, updates and rounds must carry the aggregator's run id
+    checkpoint_dir: Path | None = None  # the aggregator's: with it, models, updates and rounds must carry its run id
     intersections: frozenset[str] | None = None
     shapes: dict | None = None
     max_rounds: int = 64
@@ -125,24 +126,20 @@ class TrafficWatcher:
         self._known_run_id: str | None = None
 
     def limit(self, rounds: int, intersections, shapes: dict | None = None, bounds: Bounds | None = None,
-              run_id_file: Path | None = None) -> TrafficWatcher:
+              checkpoint_dir: Path | None = None) -> TrafficWatcher:
         """Accept only this run's rounds, intersections, weight shapes, plausible values and aggregator run
         (what is already set stays)."""
         self.rounds = self.rounds if self.rounds is not None else rounds
         self.intersections = self.intersections if self.intersections is not None else frozenset(intersections)
         self.shapes = self.shapes if self.shapes is not None else shapes
         self.bounds = self.bounds if self.bounds is not None else bounds
-        self.run_id_file = self.run_id_file if self.run_id_file is not None else run_id_file
+        self.checkpoint_dir = self.checkpoint_dir if self.checkpoint_dir is not None else checkpoint_dir
         return self
 
     def _run_id(self) -> str | None:
-        """The aggregator's run id, read once from its run directory (it writes the file before any round)."""
-        if self._known_run_id is None and self.run_id_file is not None:
-            try:
-                text = self.run_id_file.read_text().strip()
-                self._known_run_id = text if len(text) == 16 else None
-            except OSError:
-                pass
+        """The aggregator's run id, read from its checkpoint directory until found (it is written before any round)."""
+        if self._known_run_id is None and self.checkpoint_dir is not None:
+            self._known_run_id = read_run_id(self.checkpoint_dir)
         return self._known_run_id
 
     def on(self, router: str):
@@ -219,7 +216,7 @@ class TrafficWatcher:
         if self.bounds is not None and weights_problem(self.bounds, wire_to_arrays(msg.weights)):
             self.rejects.refuse(kind, "weights_out_of_range")
             return None
-        if self.run_id_file is not None and msg.run_id != self._run_id():
+        if self.checkpoint_dir is not None and msg.run_id != self._run_id():
             self.rejects.refuse(kind, "other_run")
             return None
         return msg

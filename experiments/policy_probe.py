@@ -21,7 +21,7 @@ import numpy as np
 from common.config import load_config
 from common.policy import FEATURE_SCALE, NumpyPolicy
 from common.runtime import event, setup_logging
-from vehicle_interactor.evaluation import evaluate
+from vehicle_interactor import evaluate
 
 log = logging.getLogger("ducf.experiments.policy_probe")
 DENSITIES = [300.0, 900.0, 1500.0, 2100.0]
@@ -29,7 +29,7 @@ DENSITIES = [300.0, 900.0, 1500.0, 2100.0]
 
 def collect(cfg, seconds: float, seed: int, policy=None):
     """(states, rule actions, vehicle keys, per-intersection metrics, mean |model − rule| per 25 m travelled)."""
-    from vehicle_interactor.world import World
+    from vehicle_interactor import World
 
     world = World(cfg, DENSITIES, seed=seed)
     states, actions, vehicles, errors, travelled = [], [], [], [], []
@@ -87,7 +87,7 @@ def model_alone(cfg, trainer, eval_seconds: float) -> list[dict]:
 def probe(features: str, seconds: float, eval_seconds: float, dagger_rounds: int) -> dict:
     import torch
 
-    from edge_trainer.trainer import ImitationTrainer
+    from edge_trainer import ImitationTrainer
 
     torch.set_num_threads(1)
     cfg = load_config(None, {"state.features": features})

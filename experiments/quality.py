@@ -7,7 +7,7 @@ import numpy as np
 from common.codec import wire_to_arrays
 from common.config import load_config
 from common.policy import NumpyPolicy
-from vehicle_interactor.world import World
+from vehicle_interactor import World
 
 HELD_OUT_SEED = 9_001  # no training run uses it
 

@@ -3,13 +3,13 @@
     python -m experiments.rl --density 1200 --episodes 10 --seed 0 [--out runs/rl.json]
 
 Every vehicle of one intersection at one training density is an agent of the PettingZoo environment
-`vehicle_interactor.env` (the interface a user's RL library drives) and is driven by the actor plus
+`vehicle_interactor.IntersectionParallelEnv` (the interface a user's RL library drives) and is driven by the actor plus
 exploration noise (Gaussian, or Ornstein-Uhlenbeck per vehicle); each agent's step is a transition
 (s, a, r, s', done) for a bounded replay buffer, and the actor and a critic Q(s, a) are trained with
 DDPG (target networks, soft update). The reward is the environment's (`config.reward`'s terms) with
 DDPG's weights, `DDPGParams.reward`. The actor *is* the project's
-policy (`edge_trainer.policy_net.PolicyNet`), so its weights drive `common.policy.NumpyPolicy` and
-`vehicle_interactor.evaluation.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
+policy (`edge_trainer.make_policy`), so its weights drive `common.policy.NumpyPolicy` and
+`vehicle_interactor.evaluate` like any imitation-learned model. Reward, τ convention and hyper-parameters:
 docs/DESIGN-CHOICES.md, "RL benchmark (DDPG)". Each episode is a fresh `World` with its own seed
 (never one of the evaluation's held-out seeds).
 """
@@ -34,7 +34,7 @@ from torch import nn
 from common.config import DUCFConfig, RewardParams, load_config
 from common.messages import STATE_DIM
 from common.policy import ACTION_SCALE, FEATURE_SCALE
-from edge_trainer.policy_net import make_policy, policy_arrays
+from edge_trainer import make_policy, policy_arrays
 
 log = logging.getLogger("ducf.experiments.rl")
 DEFAULT_EPISODES = 10  # 6000 gradient steps (the paper's convergence), ≈ 30 s of CPU per density (docs/DESIGN-CHOICES.md)
@@ -236,7 +236,7 @@ class DDPG:
 def run_episode(learner: DDPG, cfg: DUCFConfig, density: float, world_seed: int, episode: int) -> dict:
     """One episode of `cfg.episode_seconds` of the PettingZoo environment, its world built from
     `world_seed`; every step's agents feed the buffer and the learner trains."""
-    from vehicle_interactor.env import IntersectionParallelEnv  # the rl extra (pettingzoo, gymnasium)
+    from vehicle_interactor import IntersectionParallelEnv  # the rl extra (pettingzoo, gymnasium)
 
     w, p = cfg.world, learner.params
     env = IntersectionParallelEnv(cfg.model_copy(update={"reward": p.reward}), density=density)
@@ -316,7 +316,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write curve, evaluation and config as JSON here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
-    from vehicle_interactor.evaluation import evaluate
+    from vehicle_interactor import evaluate
 
     cfg = load_config(overrides=args.sets)
     started = time.perf_counter()

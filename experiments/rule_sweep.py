@@ -20,7 +20,7 @@ import numpy as np
 from common.config import load_config
 from experiments.runs import INDICATORS
 from experiments.stats import mean_ci
-from vehicle_interactor.world import World
+from vehicle_interactor import World
 
 log = logging.getLogger("ducf.experiments.rule_sweep")
 DENSITIES = (300, 600, 900, 1200, 1500, 1800, 2100)

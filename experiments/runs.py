@@ -243,7 +243,7 @@ class Runner:
         return load_config(self.config, [*self.profile.run_sets(), *self.sets])
 
     def evaluate(self, weights) -> list[dict]:
-        from vehicle_interactor.evaluation import evaluate
+        from vehicle_interactor import evaluate
 
         started = time.monotonic()
         p = self.profile
@@ -255,7 +255,7 @@ class Runner:
         """The rule on the held-out evaluation seeds at every evaluation density (once: it has no training)."""
         if self._rule is None:
             from common.policy import initial_arrays
-            from vehicle_interactor.evaluation import evaluate
+            from vehicle_interactor import evaluate
 
             cfg, p = self.eval_config(), self.profile
             self._rule = evaluate(cfg, initial_arrays(0, cfg.learning.hidden), list(p.eval_densities), p.eval_seconds,

@@ -21,7 +21,7 @@ from common.policy import NumpyPolicy, initial_arrays
 
 
 def drive(arrays, seconds: float, sets: dict) -> tuple[list[int], float]:
-    from vehicle_interactor.world import World
+    from vehicle_interactor import World
 
     world = World(load_config(None, sets), [2100.0] * 3 + [900.0] * 3, seed=list(range(70, 76)))
     policy = NumpyPolicy(arrays)

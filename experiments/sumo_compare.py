@@ -32,9 +32,8 @@ from common.config import load_config
 from common.model_file import read_model_message
 from common.policy import NumpyPolicy
 from common.runtime import event, setup_logging
-from vehicle_interactor.evaluation import HELD_OUT_SEED
 from experiments.stats import mean_ci
-from vehicle_interactor.sumo_backend import BASELINE_JUNCTIONS, SUMO_MODES, free_flow_time, run_sumo, with_delays
+from vehicle_interactor import BASELINE_JUNCTIONS, HELD_OUT_SEED, SUMO_MODES, free_flow_time, run_sumo, with_delays
 
 log = logging.getLogger("ducf.experiments.sumo_compare")
 DENSITIES = (300.0, 900.0, 1500.0, 2100.0)
@@ -56,7 +55,7 @@ def cells() -> list[tuple[str, str]]:
 def run_cell(cfg, simulator: str, controller: str, density: float, seeds: list[int], seconds: float, policy) -> list[dict]:
     """Every seed's metrics of one cell (the seeds run as one batch: intersections of one world, or copies of
     the junction in one SUMO)."""
-    from vehicle_interactor.world import World
+    from vehicle_interactor import World
 
     if simulator == "ducf":
         world = World(cfg, [density] * len(seeds), seed=seeds, record_trajectory=True)

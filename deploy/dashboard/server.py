@@ -30,7 +30,7 @@ def geometry() -> dict:
     vehicle interactor's own table (vehicle_interactor/geometry.py), so the page draws what is simulated."""
     import numpy as np
 
-    from vehicle_interactor.geometry import LANE_NAMES, N_LANES, lane_xy
+    from vehicle_interactor import LANE_NAMES, N_LANES, lane_xy
 
     lanes = np.arange(N_LANES)
     ax, ay = lane_xy(lanes, np.ones(N_LANES), 0.0)
