@@ -1,7 +1,10 @@
 """The edge trainer daemon: stores its intersection's experience, imitates the rule, joins FL rounds.
 
-Wiring only; the parts are pure: `store.ExperienceStore` (the persistent experience database),
-`trainer.ImitationTrainer` (Eq. 7) and `trainer.eq13_threshold` (Eq. 13).
+Wiring only; the parts are pure: `rounds.RoundProtocol` (which run and rounds it takes part in, when it
+redoes or resends, when it adopts a global model: the daemon decodes and checks each message, hands it
+to the core under one lock and carries out what it decides), `store.ExperienceStore` (the persistent
+experience database), `trainer.ImitationTrainer` (Eq. 7, the daemon's ``learner``) and
+`trainer.eq13_threshold` (Eq. 13).
 
 Pacing: the trainer takes ``learning.steps_per_sim_second`` gradient steps per simulated second of its
 vehicles' clock, so results do not depend on CPU speed. Steps are taken only inside a round; a round
@@ -19,9 +22,9 @@ per trainer and round, so a copy that did arrive is refused as a duplicate (docs
 "WAN faults").
 
 Trust boundary: every input is decoded by the codec, checked by :mod:`common.validation` and by the
-stateful rules here (a vehicle clock that runs backwards without a new run id, or past what this
-trainer has trained plus the allowed lead; rounds of another aggregator run or too far from the last
-one taken part in), and refused and counted per kind and reason when it fails (docs/DESIGN-CHOICES.md,
+stateful rules (here: a vehicle clock that runs backwards without a new run id, or past what this
+trainer has trained plus the allowed lead; in the round core: rounds of another aggregator run or too
+far from the last one taken part in), and refused and counted per kind and reason when it fails (docs/DESIGN-CHOICES.md,
 "Round protocol").
 """
 
@@ -37,7 +40,7 @@ import numpy as np
 
 from common import keys, metrics
 from common.bus import Bus, Message, get_latest, payload_bytes
-from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire, wire_to_arrays
+from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire
 from common.config import STRATEGY_NAMES, DUCFConfig
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
                              ExperienceBatch, GlobalModel, LocalUpdate, RoundStart, Threshold)
@@ -48,6 +51,7 @@ from common.signing import Signer
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
 from common.wire_limits import limits_from_config
+from edge_trainer.rounds import Action, CloudChanged, Refuse, Resend, RoundProtocol, RunJoined, RunPosition
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
@@ -61,6 +65,8 @@ KEEP_RECORDS = 1000  # update records kept for the stats file; older ones are in
 
 
 class EdgeTrainer:
+    """The adapter around the round core (``rounds``) and the learner: bus callbacks in, puts and a store out."""
+
     def __init__(self, cfg: DUCFConfig, bus: Bus, intersection: str, density: float, stop: StopFlag):
         if density <= 0:
             raise ValueError(f"density must be > 0, got {density}")
@@ -69,18 +75,17 @@ class EdgeTrainer:
         self.shapes = expected_shapes(cfg.learning.hidden)
         self._experience_prefix = keys.experience_prefix(self.intersection)
         self.store = ExperienceStore(Path(cfg.store.path) / f"{self.intersection}.sqlite", cfg.store.max_records, self.bounds)
-        self.trainer = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
+        self.learner = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
         meta = self.store.get_meta
         count_ok = lambda v: type(v) is int and 0 <= v <= 2**40  # noqa: E731
-        self.trainer.step = meta("train_steps", 0, count_ok)
-        if cfg.learning.init_model_file and self.trainer.step == 0:  # a fresh trainer: start from the file
+        self.learner.steps_taken = meta("train_steps", 0, count_ok)
+        if cfg.learning.init_model_file and self.learner.steps_taken == 0:  # a fresh trainer: start from the file
             self.start_from_file(cfg.learning.init_model_file)
-        self.covered = float(meta("covered_sim_time", 0.0, lambda v: type(v) in (int, float) and 0 <= v <= self.bounds.max_sim_time))
+        sim_time_ok = lambda v: type(v) in (int, float) and 0 <= v <= self.bounds.max_sim_time  # noqa: E731
+        # the simulated time our steps stand for (what Threshold announces); older stores call it covered_sim_time
+        self.trained_sim_time = float(meta("trained_sim_time", meta("covered_sim_time", 0.0, sim_time_ok), sim_time_ok))
         self.version = meta("model_version", 0, count_ok)
-        self.global_version = meta("global_version", 0, count_ok)  # of the global model our weights start from
-        self.last_round = meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= 2**40)
-        self.run_id: str | None = meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == 16))
-        self.in_run = False  # since this process started, a round start or global model of our run was accepted (health)
+        self.rounds = RoundProtocol(cfg.limits.max_round_step, RunPosition.read(meta), RUN_LOOKUP_EVERY_S)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log, limits_from_config(cfg))
         self.signer = Signer.from_config(cfg)
@@ -90,12 +95,9 @@ class EdgeTrainer:
         self.clock = 0.0
         self.clock_run: str | None = None  # run id of the vehicle interactor whose clock we follow
         self.vehicle_counts = {"generated": 0, "uploaded": 0}
-        self.pending_round: RoundStart | None = None
-        self.pending_global: tuple[GlobalModel, dict] | None = None
         self._features = cfg.state.features
         self._wire_version = EXPERIENCE_WIRE_VERSIONS[cfg.state.features]
-        self.round: RoundStart | None = None
-        self.round_steps = 0
+        self.round_steps = 0  # of the round in progress (self.rounds.round)
         self.round_losses: list[float] = []
         self.threshold: float | None = None
         self.received = 0
@@ -105,19 +107,14 @@ class EdgeTrainer:
         self.stored_at_exit = len(self.store)
         self._model_payload = self._model_message()
         self._threshold_payload: bytes | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # serializes the calls into self.rounds (bus threads and the loop)
         self._inbox_lock = threading.Lock()
-        self._run_lookup_due = True  # ask the aggregator which run it is in: at start and when it (re)appears
-        self._last_lookup = -RUN_LOOKUP_EVERY_S
-        self.cloud_reachable = False  # the aggregator's liveliness token is seen
-        self._last_update: bytes | None = None  # the last LocalUpdate sent, for its round only
-        self._resend_due = False  # the cloud came back: resend it if the aggregator's open round is still that one
         self.updates_resent = 0
         self.cut_off_sim_s = 0.0  # simulated seconds driven while cut off, with no steps taken
         self._last_pass = time.monotonic()
 
     def start_from_file(self, path: str) -> None:
-        self.trainer.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
+        self.learner.load_arrays(load_checked(path, self.bounds, self.cfg.learning.hidden)[1])
         event(log, "model_loaded", path=str(path))
 
     # ------------------------------------------------------------------ wire inputs (the bus's threads)
@@ -177,7 +174,7 @@ class EdgeTrainer:
         lead = self.cfg.learning.max_lead_s
         if problem is None and msg.run_id == self.clock_run and msg.sim_time < self.clock:
             problem = "clock_backwards"  # a restart is announced by a new run id
-        if problem is None and lead > 0 and msg.sim_time > self.covered + lead + self.cfg.limits.clock_slack_s:
+        if problem is None and lead > 0 and msg.sim_time > self.trained_sim_time + lead + self.cfg.limits.clock_slack_s:
             problem = "clock_ahead_of_training"  # vehicles never run further ahead of our steps than that
         if problem is not None:
             return self.rejects.refuse("clock", problem, f"sim_time={msg.sim_time:.6g}")
@@ -187,106 +184,46 @@ class EdgeTrainer:
         self.vehicle_counts = {"generated": msg.generated, "uploaded": msg.uploaded}
 
     def on_round(self, payload: bytes, looked_up: bool = False) -> None:
-        """A RoundStart, pushed or (``looked_up``) the reply to our own query of the aggregator's open round.
-
-        Pushed rounds must belong to our run and lie within ``limits.max_round_step`` of the last round we
-        took part in. A pushed round of another run is refused and makes us ask the aggregator; its
-        reply is the one way to join a run (a fresh aggregator's, or one that went on while we were down).
-        """
+        """A RoundStart, pushed or (``looked_up``) the reply to our own query of the aggregator's open round:
+        checked here, decided by :meth:`RoundProtocol.on_round <edge_trainer.rounds.RoundProtocol.on_round>`."""
         got = decode_model(self.rejects, payload, RoundStart, "round_start", self.shapes,
                            lambda m, a: self.signer.problem(m) or round_start_problem(self.bounds, m, a, STRATEGY_NAMES))
-        if got is None:
-            return
-        msg, problem, resend = got[0], None, None
-        if problem is None and not looked_up and msg.run_id != self.run_id:
-            self._run_lookup_due = True
-            if self.run_id is None:
-                return  # not in any run yet: the lookup will join the aggregator's
-            problem = "other_run"
-        with self._lock:
-            if problem is None and not looked_up and not (
-                    self.last_round <= msg.round <= self.newest_round() + self.cfg.limits.max_round_step):
-                problem = "round_out_of_step"
-            if problem is None:
-                if msg.run_id != self.run_id:  # joining a run: its rounds count from scratch
-                    event(log, "run_joined", run_id=msg.run_id, previous_run=self.run_id, round=msg.round)
-                    self.run_id, self.last_round = msg.run_id, -1
-                    self.round = None
-                    self._last_update = None
-                    self.persist()
-                # an idle trainer also redoes its last round when the aggregator re-runs (re-pushes) a round it
-                # lost; a looked-up copy of a round we already finished is only the aggregator still waiting
-                redo_ok = not looked_up
-                fresh = (msg.round > self.round.round if self.round is not None
-                         else msg.round > self.last_round or (redo_ok and msg.round == self.last_round))
-                if fresh:
-                    self.pending_round = msg
-                elif looked_up and self.round is None and msg.round == self.last_round and self._resend_due:
-                    resend = self._last_update  # sent while cut off, perhaps: the aggregator still waits for it
-                self.in_run = True
-                if looked_up:
-                    self._resend_due = False
-        if problem is not None:
-            self.rejects.refuse("round_start", problem, f"round={msg.round}")
-        if resend is not None:
-            self.bus.put(keys.cloud_update(self.intersection), resend)
-            self.updates_resent += 1
-            event(log, "update_resent", round=msg.round)
+        if got is not None:
+            with self._lock:
+                actions = self.rounds.on_round(*got, looked_up=looked_up)
+            self.carry_out(actions)
 
     def on_global(self, payload: bytes) -> None:
-        """A round's global model: adopted, once we are idle, if it is of our run and newer than ours (the
-        last round's reaches the vehicles this way; the others also start the next round)."""
+        """A round's global model: checked here, kept by the core for adoption once we are idle if it is of
+        our run and newer than ours (the last round's reaches the vehicles this way)."""
         got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
                            lambda m, a: self.signer.problem(m) or global_model_problem(self.bounds, m, a))
-        if got is None:
-            return
-        (msg, arrays), problem = got, None
-        with self._lock:
-            if msg.run_id != self.run_id:
-                self._run_lookup_due = True  # the reply to our lookup decides which run we are in
-                if self.run_id is None:
-                    return  # not in any run yet (just started): nothing to refuse
-                problem = "other_run"
-            elif not msg.round <= self.newest_round() + self.cfg.limits.max_round_step:
-                problem = "round_out_of_step"
-            if problem is None and msg.version < self.global_version:
-                problem = "older_version"  # a replay: the aggregator's versions only grow within a run
-            if problem is None:
-                self.in_run = True  # the aggregator's run is ours (after its last round, its model says so)
-            if problem is None and msg.version > self.global_version:
-                self.pending_global = (msg, arrays)
-        if problem is not None:
-            self.rejects.refuse("global_model", problem, f"round={msg.round} version={msg.version}")
-
-    def newest_round(self) -> int:
-        """The newest round we finished, train or are about to: a round joined by lookup (after a cut, say)
-        counts before it is finished, so the rounds pushed after it are in step."""
-        return max(self.last_round, -1 if self.round is None else self.round.round,
-                   -1 if self.pending_round is None else self.pending_round.round)
-
-    def maybe_adopt_global(self) -> None:
-        with self._lock:
-            if self.round is not None or self.pending_global is None:
-                return  # a round in progress trains from its own start; the newest global comes with the next
-            (msg, arrays), self.pending_global = self.pending_global, None
-            if msg.version <= self.global_version:
-                return
-        self.trainer.load_arrays(arrays)
-        self.global_version = msg.version
-        event(log, "global_adopted", round=msg.round, global_version=msg.version)
-        self.publish_model()
-        self.persist()
+        if got is not None:
+            with self._lock:
+                actions = self.rounds.on_global(*got)
+            self.carry_out(actions)
 
     def on_aggregator_alive(self, key: str, reachable: bool) -> None:
-        if reachable:
-            self._run_lookup_due = True
-        if reachable and not self.cloud_reachable:
-            self._resend_due = True
-        if reachable != self.cloud_reachable:
-            event(log, "cloud_reachable" if reachable else "cloud_lost", logging.INFO if reachable else logging.WARNING,
-                  last_round=self.last_round, in_round=self.round is not None)
-        self.cloud_reachable = reachable
+        with self._lock:
+            actions = self.rounds.on_aggregator(reachable)
+        self.carry_out(actions)
 
+    def carry_out(self, actions: tuple[Action, ...]) -> None:
+        """Do what the round protocol decided on a message or an event (outside the lock: these put and log)."""
+        for action in actions:
+            match action:
+                case Refuse(kind, reason, detail):
+                    self.rejects.refuse(kind, reason, detail)
+                case RunJoined(run_id, previous_run, r):
+                    event(log, "run_joined", run_id=run_id, previous_run=previous_run, round=r)
+                    self.persist()
+                case Resend(payload, r):
+                    self.bus.put(keys.cloud_update(self.intersection), payload)
+                    self.updates_resent += 1
+                    event(log, "update_resent", round=r)
+                case CloudChanged(reachable, last_round, in_round):
+                    event(log, "cloud_reachable" if reachable else "cloud_lost", logging.INFO if reachable else logging.WARNING,
+                          last_round=last_round, in_round=in_round)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -303,7 +240,7 @@ class EdgeTrainer:
         ]
         token = s.declare_token(keys.alive(keys.ROLE_ET, x))
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
-              train_steps=self.trainer.step, last_round=self.last_round)
+              train_steps=self.learner.steps_taken, last_round=self.rounds.last_round)
         self.look_up_run(timeout_s=2.0)
         payload = get_latest(s, keys.cloud_model(), timeout_s=1.0)  # a restart picks up the newest global model
         if payload is not None:
@@ -356,58 +293,78 @@ class EdgeTrainer:
         self.received += int(ok.sum())
 
     def look_up_run(self, timeout_s: float = 1.0) -> None:
-        """Ask the aggregator for its open round (and so its run) when due, at most once a second."""
-        now = time.monotonic()
-        if not self._run_lookup_due or now - self._last_lookup < RUN_LOOKUP_EVERY_S:
-            return
-        self._run_lookup_due, self._last_lookup = False, now
-        payload = get_latest(self.bus, keys.CLOUD_ROUND, timeout_s=timeout_s)
-        if payload is not None:
-            self.on_round(payload, looked_up=True)
+        """Ask the aggregator for its open round (and so its run) when the core says it is due."""
+        with self._lock:
+            due = self.rounds.take_lookup(time.monotonic())
+        if due:
+            payload = get_latest(self.bus, keys.CLOUD_ROUND, timeout_s=timeout_s)
+            if payload is not None:
+                self.on_round(payload, looked_up=True)
 
     def maybe_start_round(self) -> None:
         with self._lock:
-            msg, self.pending_round = self.pending_round, None
-        if msg is None:
+            abandoned = self.rounds.round
+            start = self.rounds.start_pending_round()
+        if start is None:
             return
-        self.trainer.load_arrays(wire_to_arrays(msg.weights, self.shapes))  # checked on receipt
-        if self.round is not None:
-            event(log, "round_abandoned", logging.WARNING, round=self.round.round, steps=self.round_steps)
-        self.round, self.round_steps, self.round_losses = msg, 0, []
-        self.global_version = msg.global_version
-        event(log, "round_started", round=msg.round, global_version=msg.global_version, stored=len(self.store))
+        if abandoned is not None:
+            event(log, "round_abandoned", logging.WARNING, round=abandoned.round, steps=self.round_steps)
+        self.round_steps, self.round_losses = 0, []
+        event(log, "round_started", round=start.msg.round, global_version=start.msg.global_version, stored=len(self.store))
+        self.adopt(start.arrays)
+
+    def maybe_adopt_global(self) -> None:
+        with self._lock:
+            adoption = self.rounds.take_global()
+        if adoption is not None:
+            event(log, "global_adopted", round=adoption.msg.round, global_version=adoption.msg.version)
+            self.adopt(adoption.arrays)
+
+    def adopt(self, arrays) -> None:
+        """Start from a global model the core has just taken (and set ``global_version`` for): load it,
+        tell the vehicles, persist.
+
+        One path for the two messages that carry global weights: the aggregator sends the model it
+        aggregated in round r twice, as GlobalModel r (for the vehicles and idle trainers; after a run's
+        last round it is the only copy) and as the weights of RoundStart r+1 (so that every trainer of
+        round r+1 starts from the same point, one that missed GlobalModel r or joined late included).
+        The arrays were checked on receipt (:func:`common.validation.decode_model`).
+        """
+        self.learner.load_arrays(arrays)
         self.publish_model()
+        self.persist()
 
     def train_chunk(self) -> bool:
         """Take the gradient steps the vehicles' clock allows; False when there was nothing to do."""
-        if self.round is None:
+        r = self.rounds.round
+        if r is None:
             return False
         rate = self.cfg.learning.steps_per_sim_second
-        budget = int((self.clock - self.covered) * rate + 1e-9)
+        budget = int((self.clock - self.trained_sim_time) * rate + 1e-9)
         todo = min(budget, self.cfg.federation.local_steps - self.round_steps, STEPS_PER_CHUNK)
         if todo <= 0:
             return False
         batch = self.cfg.learning.batch_size
         if len(self.store) < batch:  # too little experience yet: these steps are forfeited, time moves on
             self.forfeited_steps += todo
-            self.covered += todo / rate
+            self.trained_sim_time += todo / rate
             self.persist()
             self.publish_threshold()
             return True
         for _ in range(todo):
             states, actions = self.store.sample(self.rng, batch)
-            loss, per_sample = self.trainer.train_step(states, actions)
+            loss, per_sample = self.learner.train_step(states, actions)
             self.round_losses.append(loss)
             # Eq. 13 from each training batch: the ⌊p·B⌋-th smallest loss (0-based)
             self.threshold = eq13_threshold(per_sample, self.cfg.learning.discard_factor)
         self.round_steps += todo
-        self.covered += todo / rate
-        if self.trainer.step % self.cfg.learning.publish_every < todo:
+        self.trained_sim_time += todo / rate
+        if self.learner.steps_taken % self.cfg.learning.publish_every < todo:
             self.publish_model()
         self.persist()  # before Th announces the progress: a restart never claims less than the vehicles saw
         self.publish_threshold()
         if self.round_steps >= self.cfg.federation.local_steps:
-            self.finish_round()
+            self.finish_round(r)
         return True
 
     def let_time_pass(self) -> None:
@@ -417,18 +374,17 @@ class EdgeTrainer:
         if now - self._last_pass < 0.1:  # ten passes a second: each one persists and announces
             return
         elapsed, self._last_pass = min(now - self._last_pass, 1.0), now
-        if self.cloud_reachable or self.run_id is None or self.round is not None or self.pending_round is not None:
+        if not self.rounds.cut_off_and_idle():
             return
-        step = min(self.clock - self.covered, elapsed)
+        step = min(self.clock - self.trained_sim_time, elapsed)
         if step <= 0:
             return
-        self.covered += step
+        self.trained_sim_time += step
         self.cut_off_sim_s += step
         self.persist()
         self.publish_threshold()
 
-    def finish_round(self) -> None:
-        r = self.round
+    def finish_round(self, r: RoundStart) -> None:
         train_loss = float(np.mean(self.round_losses)) if self.round_losses else 0.0
         msg = self.signer.sign(LocalUpdate(
             run_id=r.run_id,
@@ -441,21 +397,22 @@ class EdgeTrainer:
             steps=self.round_steps,
             state_features=self._features,
         ))
-        payload = self._last_update = encode(msg)
+        payload = encode(msg)
         self.bus.put(keys.cloud_update(self.intersection), payload)
         record = {"round": r.round, "train_loss": train_loss, "samples": len(self.store), "steps": self.round_steps,
-                  "train_steps_total": self.trainer.step, "bytes": len(payload)}
+                  "train_steps_total": self.learner.steps_taken, "bytes": len(payload)}
         self.updates_sent.append(record)
         event(log, "update_sent", intersection=self.intersection, **record)
-        self.last_round, self.round = r.round, None
+        with self._lock:
+            self.rounds.round_finished(r, payload)
         self.persist()
 
     # ------------------------------------------------------------------ outputs
     def _weights(self):
-        return weights_to_wire(self.trainer.arrays())
+        return weights_to_wire(self.learner.arrays())
 
     def _model_message(self) -> bytes:
-        return encode(self.signer.sign(EdgeModel(intersection=self.intersection, version=self.version, global_version=self.global_version,
+        return encode(self.signer.sign(EdgeModel(intersection=self.intersection, version=self.version, global_version=self.rounds.global_version,
                                                  weights=self._weights(), state_features=self._features)))
 
     def publish_model(self) -> None:
@@ -468,16 +425,17 @@ class EdgeTrainer:
             intersection=self.intersection,
             threshold=self.threshold,
             model_version=self.version,
-            trained_sim_time=self.covered,
-            train_steps=self.trainer.step,
+            trained_sim_time=self.trained_sim_time,
+            train_steps=self.learner.steps_taken,
         )
         self._threshold_payload = encode(msg)
         self.bus.put(keys.edge_threshold(self.intersection), self._threshold_payload)
 
     def persist(self) -> None:
-        self.store.set_meta_many({"train_steps": self.trainer.step, "covered_sim_time": self.covered,
-                                  "model_version": self.version, "global_version": self.global_version,
-                                  "last_round": self.last_round, "run_id": self.run_id})
+        with self._lock:
+            position = self.rounds.position
+        self.store.set_meta_many({"train_steps": self.learner.steps_taken, "trained_sim_time": self.trained_sim_time,
+                                  "model_version": self.version, **position.meta()})
 
     def stats(self) -> dict:
         return {
@@ -489,16 +447,16 @@ class EdgeTrainer:
             "stored": self.stored_at_exit,
             "store_rows": len(self.store),  # now (`stored` is the count at exit)
             "store_bytes": self.store.disk_bytes(),
-            "train_steps": self.trainer.step,
+            "train_steps": self.learner.steps_taken,
             "forfeited_steps": self.forfeited_steps,
             "model_version": self.version,
-            "global_version": self.global_version,
-            "last_round": self.last_round,
+            "global_version": self.rounds.global_version,
+            "last_round": self.rounds.last_round,
             "updates": list(self.updates_sent),
             "vehicle_counts": self.vehicle_counts,
-            "run_id": self.run_id,
-            "in_run": self.in_run,
-            "cloud_reachable": self.cloud_reachable,
+            "run_id": self.rounds.run_id,
+            "in_run": self.rounds.in_run,
+            "cloud_reachable": self.rounds.cloud_reachable,
             "cut_off_sim_s": round(self.cut_off_sim_s, 2),
             "updates_resent": self.updates_resent,
             "rejected": self.rejects.snapshot(),

@@ -64,22 +64,23 @@ def _batch(states: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, torch
 
 
 class ImitationTrainer:
-    """A policy, its Adam optimizer and the global gradient-step counter that drives the lr schedule.
+    """A policy, its Adam optimizer and the count of gradient steps taken, which drives the lr schedule.
 
-    ``step`` is public so the daemon can restore it after a restart (it keeps it in the store's meta).
+    ``steps_taken`` is public so the daemon can restore it after a restart (it keeps it in the store's
+    meta as ``train_steps``).
     """
 
     def __init__(self, params: LearningParams, seed: int) -> None:
         self.params = params
         self.net: PolicyNet = make_policy(seed, params.hidden)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=params.lr)
-        self.step = 0
+        self.steps_taken = 0
 
     @property
     def lr(self) -> float:
         """The learning rate the next :meth:`train_step` will use."""
         p = self.params
-        return linear_lr(self.step, p.total_steps, p.lr, p.lr_final)
+        return linear_lr(self.steps_taken, p.total_steps, p.lr, p.lr_final)
 
     def train_step(self, states: np.ndarray, actions: np.ndarray) -> tuple[float, np.ndarray]:
         """One Adam step on Eq. 7, L = (1/B) Σ (π(s_i) − a_i)².
@@ -96,7 +97,7 @@ class ImitationTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        self.step += 1
+        self.steps_taken += 1
         return float(loss.detach()), per_sample.detach().numpy().astype(np.float32)
 
     @torch.no_grad()
@@ -112,7 +113,7 @@ class ImitationTrainer:
     def load_arrays(self, arrays: Mapping[str, np.ndarray], reset_optimizer: bool = False) -> None:
         """Replace the weights (e.g. by a round's global model); CodecError on wrong names/shapes or NaN/inf.
 
-        Adam's moments are kept unless ``reset_optimizer``; the step counter is never touched.
+        Adam's moments are kept unless ``reset_optimizer``; the count of steps taken is never touched.
         """
         if not all(np.isfinite(np.asarray(v, dtype=np.float64)).all() for v in arrays.values()):
             raise CodecError("weights contain NaN or inf")

@@ -68,6 +68,7 @@ def test_every_limit_attack_is_refused_by_its_receiver(tmp_path):
     from deploy.chaos import LIMIT_ATTACKS, limit_attack
     from edge_trainer.daemon import EdgeTrainer
     from tests.unit.fakes import FakeSample
+    from tests.unit.test_trainer_rounds import trainer_in_run
 
     limits = wire_limits()
     old = encode(GlobalModel(run_id=RUN, round=0, version=1, weights=weights_to_wire(initial_arrays(1)), strategy="density"))
@@ -75,7 +76,7 @@ def test_every_limit_attack_is_refused_by_its_receiver(tmp_path):
     reasons: dict[str, set[str]] = {}
     cfg = load_config(None, [f"store.path={tmp_path / 'store'}"])
     trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
-    trainer.run_id, trainer.last_round, trainer.global_version = RUN, 1, 2
+    trainer_in_run(trainer, RUN, 1, global_version=2)
     try:
         rng = random.Random(5)
         for _ in range(200):
@@ -93,7 +94,7 @@ def test_every_limit_attack_is_refused_by_its_receiver(tmp_path):
             # a replay is older than what the trainer holds, a forged copy no newer: neither is adopted (a forged
             # copy claiming a newer version would be, within the round-step rule: the ACL stops that, not this)
             reasons.setdefault(attack, set()).update(new)
-            assert trainer.global_version == 2, f"{attack} was adopted"
+            assert trainer.rounds.global_version == 2, f"{attack} was adopted"
         experience = experience_records(np.ones(24), [0.5], None, 1.0, 0).tobytes()
         key, data, attack = next(m for m in (limit_attack(keys.experience("A", "v1"), experience, random.Random(i))
                                              for i in range(100)) if m and m[2] == "long_id")

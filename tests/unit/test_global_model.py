@@ -12,6 +12,7 @@ from common.runtime import StopFlag
 from edge_trainer.daemon import EdgeTrainer
 from vehicle_interactor.daemon import VehicleInteractor
 from tests.unit.fakes import FakeSession
+from tests.unit.test_trainer_rounds import trainer_in_run
 
 RUN = "0123456789abcdef"
 
@@ -72,7 +73,7 @@ def test_vehicle_and_trainer_start_from_a_model_file(tmp_path):
     vi.on_model(edge_model(1, global_version=0))  # a fresh trainer's random start is older than the file
     assert vi.model_source == "file"
     et = EdgeTrainer(cfg(tmp_path, **{"learning.init_model_file": str(path)}), FakeSession(), "A", 300.0, StopFlag(install=False))
-    assert np.array_equal(et.trainer.arrays()["fc1.bias"], np.frombuffer(weights(4).tensors["fc1.bias"].data, "<f4"))
+    assert np.array_equal(et.learner.arrays()["fc1.bias"], np.frombuffer(weights(4).tensors["fc1.bias"].data, "<f4"))
     other = cfg(tmp_path, **{"vehicle.model_file": str(path), "state.features": "paper"})
     with pytest.raises(ValueError, match="refused \\(other_state_features"):
         VehicleInteractor(other, FakeSession(), "A", 300.0, StopFlag(install=False))
@@ -86,16 +87,16 @@ def test_trainer_adopts_its_runs_newer_global_model_when_idle(tmp_path):
     session = FakeSession()
     et = EdgeTrainer(cfg(tmp_path), session, "A", 300.0, StopFlag(install=False))
     et.on_global(global_model(3, seed=7))  # not in a run yet (just started): ignored, and the run looked up
-    assert et.pending_global is None and et.rejects.snapshot() == {} and et._run_lookup_due
-    et.run_id, et.last_round = RUN, 2
+    assert et.rounds.pending_global is None and et.rejects.snapshot() == {} and et.rounds.lookup_due
+    trainer_in_run(et, RUN, 2)
     et.on_global(global_model(3, seed=7, run="f" * 16))
-    assert et.pending_global is None and et.rejects.snapshot() == {"global_model:other_run": 1}
+    assert et.rounds.pending_global is None and et.rejects.snapshot() == {"global_model:other_run": 1}
     et.on_global(global_model(3, seed=7, rnd=10**6))
     assert et.rejects.snapshot()["global_model:round_out_of_step"] == 1
     et.on_global(global_model(3, seed=7, rnd=2))
     et.maybe_adopt_global()
-    assert et.global_version == 3
-    assert np.array_equal(et.trainer.arrays()["fc1.bias"], np.frombuffer(weights(7).tensors["fc1.bias"].data, "<f4"))
+    assert et.rounds.global_version == 3
+    assert np.array_equal(et.learner.arrays()["fc1.bias"], np.frombuffer(weights(7).tensors["fc1.bias"].data, "<f4"))
     key, payload = session.puts[-1]
     assert key.endswith("/model")
     from common.codec import decode

@@ -17,6 +17,7 @@ from common.runtime import StopFlag
 from common.signing import TrustedKeys, init_key_set, load_signing_key, sign
 from edge_trainer.daemon import EdgeTrainer
 from tests.unit.fakes import FakeSample, FakeSession
+from tests.unit.test_trainer_rounds import trainer_in_run
 from vehicle_interactor.daemon import VehicleInteractor
 
 RUN = "0123456789abcdef"
@@ -75,25 +76,25 @@ def test_receivers_refuse_unsigned_and_wrongly_signed_and_replayed_messages(tmp_
     signing, public = key_set
     trainer = EdgeTrainer(cfg_for(tmp_path, public), FakeSession(), "A", 300.0, StopFlag(install=False))
     try:
-        trainer.run_id, trainer.last_round = RUN, 0
+        trainer_in_run(trainer, RUN, 0)
         trainer.on_global(encode(global_model(version=1)))  # unsigned
         trainer.on_global(encode(sign(global_model(version=1), signing["trainer-A"])))  # the wrong signer
         forged = sign(global_model(version=1), signing["aggregator"]).model_copy(update={"weights": weights(7)})
         trainer.on_global(encode(forged))  # a valid signature over other weights
         trainer.maybe_adopt_global()
-        assert trainer.global_version == 0
+        assert trainer.rounds.global_version == 0
         trainer.on_global(encode(sign(global_model(version=1), signing["aggregator"])))
         trainer.maybe_adopt_global()
-        assert trainer.global_version == 1
+        assert trainer.rounds.global_version == 1
         trainer.on_global(encode(sign(global_model(version=2, round_=1), signing["aggregator"])))
         trainer.maybe_adopt_global()
         trainer.on_global(encode(sign(global_model(version=1), signing["aggregator"])))  # replayed, signed and all
-        assert trainer.global_version == 2
+        assert trainer.rounds.global_version == 2
         rs = RoundStart(run_id=RUN, round=1, weights=weights(), deadline_s=60.0, strategy="density", global_version=1)
         trainer.on_round(encode(rs))
-        assert trainer.pending_round is None
+        assert trainer.rounds.pending_round is None
         trainer.on_round(encode(sign(rs, signing["aggregator"])))
-        assert trainer.pending_round is not None
+        assert trainer.rounds.pending_round is not None
         assert trainer.rejects.snapshot() == {"global_model:unsigned": 1, "global_model:bad_signature": 2,
                                               "global_model:older_version": 1, "round_start:unsigned": 1}
     finally:

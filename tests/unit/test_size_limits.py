@@ -24,6 +24,7 @@ from common.zenoh_session import make_config, router_config
 from deploy import secure_profile
 from edge_trainer.daemon import EdgeTrainer
 from tests.unit.fakes import FakeSample, FakeSession, LengthOnlyPayload
+from tests.unit.test_trainer_rounds import trainer_in_run
 from vehicle_interactor.daemon import VehicleInteractor
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -101,17 +102,17 @@ def test_a_version_2_40_global_model_cannot_stop_learning_on_the_road(tmp_path):
     cfg = config(tmp_path)
     trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
     try:
-        trainer.run_id, trainer.last_round = RUN, 0
+        trainer_in_run(trainer, RUN, 0)
         trainer.on_global(encode(global_model(2**40, 0)))
         trainer.maybe_adopt_global()
-        assert trainer.global_version == 0 and trainer.rejects.snapshot() == {"global_model:version_ahead_of_round": 1}
+        assert trainer.rounds.global_version == 0 and trainer.rejects.snapshot() == {"global_model:version_ahead_of_round": 1}
         trainer.on_global(encode(global_model(1, 0)))
         trainer.maybe_adopt_global()
-        assert trainer.global_version == 1
+        assert trainer.rounds.global_version == 1
         forged_round = RoundStart(run_id=RUN, round=1, weights=weights_to_wire(initial_arrays(3)), deadline_s=60.0,
                                   strategy="density", global_version=2**40)
         trainer.on_round(encode(forged_round))
-        assert trainer.pending_round is None and trainer.rejects.snapshot()["round_start:version_ahead_of_round"] == 1
+        assert trainer.rounds.pending_round is None and trainer.rejects.snapshot()["round_start:version_ahead_of_round"] == 1
     finally:
         trainer.store.close()
     vehicle = VehicleInteractor(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))

@@ -81,7 +81,7 @@ def test_training_lowers_the_loss():
     assert per_sample.shape == (48,) and per_sample.mean() == pytest.approx(first, rel=1e-5)
     for _ in range(199):
         trainer.train_step(s, a)
-    assert trainer.step == 200
+    assert trainer.steps_taken == 200
     assert trainer.lr == pytest.approx(linear_lr(200, 6000, 1e-3, 0.0))
     assert trainer.evaluate(s, a) < 0.2 * before
 
@@ -124,4 +124,4 @@ def test_train_step_rejects_bad_batches():
         trainer.train_step(s, a[:-1])
     with pytest.raises(ValueError, match="NaN"):
         trainer.train_step(s, np.where(np.arange(48) == 3, np.nan, a))
-    assert trainer.step == 0
+    assert trainer.steps_taken == 0

@@ -29,6 +29,7 @@ from common.wire_limits import limits_from_config
 from edge_trainer.daemon import EdgeTrainer
 from vehicle_interactor.daemon import VehicleInteractor
 from tests.unit.fakes import FakePayload, FakeSample, FakeSession, LengthOnlyPayload
+from tests.unit.test_trainer_rounds import trainer_in_run
 
 RUN = "0123456789abcdef"
 EXTREME = st.one_of(
@@ -111,11 +112,11 @@ def test_trainer_experience_extremes_never_reach_the_store(tmp_path, values, edi
 @given(clocks=st.lists(st.tuples(EXTREME, COUNT, COUNT, st.sampled_from([RUN, "fedcba9876543210", "bad"])), max_size=10))
 def test_trainer_clock_cannot_jump_or_run_backwards(tmp_path, clocks):
     with fresh_trainer(tmp_path) as trainer:
-        trainer.covered = 30.0
+        trainer.trained_sim_time = 30.0
         template = raw(Clock(run_id=RUN, intersection="A", sim_time=0.0, generated=0, uploaded=0))
         payloads = [msgpack.packb(template | {"sim_time": t, "generated": g, "uploaded": u, "run_id": r}) for t, g, u, r in clocks]
         accepted = 0
-        limit = trainer.covered + trainer.cfg.learning.max_lead_s + trainer.cfg.limits.clock_slack_s
+        limit = trainer.trained_sim_time + trainer.cfg.learning.max_lead_s + trainer.cfg.limits.clock_slack_s
         for data in payloads:
             last, refused = (trainer.clock, trainer.clock_run), trainer.rejects.total()
             trainer.on_clock(FakeSample(keys.edge_clock("A"), data))
@@ -133,22 +134,20 @@ def test_trainer_clock_cannot_jump_or_run_backwards(tmp_path, clocks):
     ["density", "median", "evil"]), st.sampled_from([0.1, 1e4])), max_size=8))
 def test_trainer_takes_only_rounds_of_its_run_within_a_step(tmp_path, rounds):
     with fresh_trainer(tmp_path) as trainer:
-        trainer.run_id, trainer.last_round = RUN, 4
         template = raw(RoundStart(run_id=RUN, round=5, weights=weights(), deadline_s=60.0, strategy="density", global_version=1))
         big = raw(RoundStart(run_id=RUN, round=5, weights=weights(1e4), deadline_s=60.0, strategy="density", global_version=1))
         for r, run, deadline, strategy, scale in rounds:
             base = big if scale > 1e3 else template
             data = msgpack.packb(base | {"round": r, "run_id": run, "deadline_s": deadline, "strategy": strategy})
             refused = trainer.rejects.total()
-            trainer.pending_round = None
+            trainer_in_run(trainer, RUN, 4)  # each round looked at alone: in run RUN after round 4, nothing pending
             trainer.on_round(data)
-            took = trainer.pending_round
+            took = None if trainer.rounds.pending_round is None else trainer.rounds.pending_round.msg
             assert (took is not None) != (trainer.rejects.total() == refused + 1)  # taken, or refused and counted
             if took is not None:
                 assert took.run_id == RUN and 4 <= took.round <= 4 + trainer.cfg.limits.max_round_step
                 assert took.strategy != "evil" and 0 < took.deadline_s <= trainer.cfg.limits.max_deadline_s
                 trainer.maybe_start_round()  # loads the weights: never raises for what on_round let through
-                trainer.round = None
 
 
 # ------------------------------------------------------------------------------ cloud aggregator
@@ -240,7 +239,7 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
     trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
     vi = VehicleInteractor(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
     ca = CloudAggregator(cfg, FakeSession(), StopFlag(install=False))
-    trainer.run_id, trainer.last_round = RUN, 0
+    trainer_in_run(trainer, RUN, 0)
     ca.open_round, ca.alive_trainers = 0, {"A"}
     Sample = Message  # noqa: N806 (what the bus hands a subscriber, the payload left as the attack made it)
 
@@ -274,7 +273,7 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
                 counted = rejects.total()
                 callback(payload)  # must never raise
                 assert rejects.total() == counted + 1, (what, rejects.snapshot())
-        assert not trainer.inbox_vehicles and trainer.pending_round is None and trainer.pending_global is None
+        assert not trainer.inbox_vehicles and trainer.rounds.pending_round is None and trainer.rounds.pending_global is None
         assert vi.policy is None and vi.threshold is None and not ca.results
         for label in {**trainer.rejects.snapshot(), **vi.rejects.snapshot(), **ca.rejects.snapshot()}:
             assert label.split(":")[1] in ("oversize", "too_many_items", "not_msgpack", "wrong_kind", "wire_form", "wire_version", "schema",
