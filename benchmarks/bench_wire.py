@@ -72,15 +72,17 @@ if mode == "raw":
     sub = s.declare_subscriber(keys.experience_all("A"), cb)
     done = lambda: count[0]
 else:
+    from common.bus import ZenohBus
     from common.config import load_config
     from common.runtime import StopFlag
     from edge_trainer.daemon import EdgeTrainer
     cfg = load_config(None, [f"store.path={tempfile.mkdtemp()}", "limits.max_inbox=10000000", "store.max_records=10000000"])
-    t = EdgeTrainer(cfg, s, "A", 2100.0, StopFlag(install=False))
-    def cb(sample):
+    bus = ZenohBus(s)  # the trainer's own port: what it receives is what the daemon receives
+    t = EdgeTrainer(cfg, bus, "A", 2100.0, StopFlag(install=False))
+    def cb(message):
         if first[0] is None: first[0] = time.perf_counter()
-        t.on_experience(sample)
-    sub = s.declare_subscriber(keys.experience_all("A"), cb)
+        t.on_experience(message)
+    sub = bus.subscribe(keys.experience_all("A"), cb)
     done = lambda: t.received
     refused = lambda: sum(t.rejects.counts.values())
 print("ready", flush=True)
