@@ -6,10 +6,10 @@ the top level is a map, the ``kind`` and ``schema_version``, then validates stri
 line saying why, so a daemon can count, log once per kind and drop.
 
 Experiences, the one message sent per vehicle per step, are not msgpack but fixed binary records
-(:data:`common.messages.EXPERIENCE_RECORD`: a marker byte msgpack never uses, a version byte, model
-version, simulated time and 26 float32 values, 118 bytes for 104 bytes of content — the msgpack map
-of schema 1 took 236); :func:`decode_experiences` checks their form in a vectorized way, and
-:mod:`common.validation` their values. A receiver of the other form refuses each clearly: msgpack
+(:data:`common.state_layout.EXPERIENCE_RECORD`: a marker byte msgpack never uses, a version byte naming
+the state layout, model version, simulated time, the 24 state values, the rule's action and the loss as
+float32, 118 bytes for 104 bytes of content — the msgpack map of schema 1 took 236);
+:func:`decode_experiences` checks their form in a vectorized way, and :mod:`common.validation` their values. A receiver of the other form refuses each clearly: msgpack
 decoders see an invalid byte, this one names the msgpack map it got.
 """
 
@@ -27,8 +27,8 @@ import numpy as np
 from pydantic import ValidationError
 
 from common import metrics
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, MESSAGE_TYPES, SCHEMA_VERSION,
-                             WireTensor, WireWeights, weights_checksum)
+from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, WireTensor, WireWeights, weights_checksum
+from common.state_layout import EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS
 
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 Msg = TypeVar("Msg")
@@ -144,8 +144,9 @@ def decode(payload: Any, expected: type[Msg] | tuple[type[Msg], ...], *, max_byt
 
 
 def decode_experiences(data: bytes, features: str = "paper") -> np.ndarray:
-    """The :data:`~common.messages.EXPERIENCE_RECORD` records in ``data`` (one or more) of the state layout
-    `features`, form-checked only."""
+    """The :data:`~common.state_layout.EXPERIENCE_RECORD` records in ``data`` (one or more) of the state layout
+    `features` (``paper``, the wire's first version, when not given: a trainer passes its `state.features`),
+    form-checked only."""
     size = EXPERIENCE_RECORD.itemsize
     if not data or len(data) % size:
         first = data[:1]

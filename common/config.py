@@ -15,8 +15,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from common.state_layout import DEFAULT_FEATURES, DEFAULT_PAD_GAP, NEIGHBOURS, StateFeatures
 
 STRATEGY_NAMES = ("density", "uniform", "samples", "median", "trimmed_mean")  # cloud_aggregator.strategies has one each
+ENGINES = ("compiled", "numpy")  # how a vehicle_interactor.world.World steps: numba kernels, or the numpy reference
 
 
 class ConfigError(ValueError):
@@ -100,13 +102,15 @@ class RuleParams(_Section):
 
 
 class StateParams(_Section):
-    n_neighbors: Literal[5] = Field(5, description="d = 4·(1+n) = 24 is fixed by the wire format")
-    pad_gap: float = Field(200.0, description="gap feature of an absent neighbour (m)")
-    features: Literal["paper", "reservation"] = Field(
-        "reservation",
-        description="paper: ego + 5 neighbours (d = 24, the paper's); reservation (default): ego + 4 neighbours + the "
-        "ego's slot reservation, what the default expert decides from — the model alone then drives without "
-        "collisions (docs/DESIGN-CHOICES.md, 'The learned policy')",
+    """The state a model reads (common.state_layout: sizes, names, scaling and ranges of every value)."""
+
+    n_neighbors: Literal[NEIGHBOURS] = Field(NEIGHBOURS, description="d = 4·(1+n) = 24 is fixed by the wire format")
+    pad_gap: float = Field(DEFAULT_PAD_GAP, description="gap feature of an absent neighbour (m)")
+    features: StateFeatures = Field(
+        DEFAULT_FEATURES,
+        description="reservation (default): ego + 4 neighbours + the ego's slot reservation, what the default expert "
+        "decides from — the model alone then drives without collisions "
+        "(docs/DESIGN-CHOICES.md, 'The learned policy'); paper: ego + 5 neighbours, the paper's state; d = 24 either way",
     )
 
 
@@ -159,8 +163,11 @@ class VehicleParams(_Section):
     episodes: int = Field(0, ge=0, description="episodes to run; 0 runs until stopped")
     realtime: bool = Field(False, description="step at 10 Hz wall clock instead of as fast as possible")
     batched: bool = Field(False, description="one experience_batch message per step instead of one message per vehicle")
-    engine: Literal["numpy", "compiled"] = Field(
-        "numpy", description="world step: the numpy reference (~70 MB a process) or numba kernels (a third faster rounds, ~170 MB)")
+    engine: Literal[ENGINES] = Field(
+        "numpy", description="this daemon's world step: numpy, the reference (~70 MB a process, numba never imported), "
+        "or compiled, numba kernels (a third faster rounds, ~170 MB); a World built in-process (ducf sim, eval, the "
+        "experiments, the environments) steps compiled whatever this says "
+        "(docs/DESIGN-CHOICES.md, 'Engine of the vehicle interactor.')")
     seed: int = 1
     model_file: str | None = Field(None, description="drive this model file (`ducf vehicle --model`) until a newer model arrives")
     learn: bool = Field(True, description="upload experience and pace on the trainer; false: only drive (a deployment)")

@@ -16,9 +16,11 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from common.keys import check_id
+from common.state_layout import (DEFAULT_FEATURES, EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_VALUES,  # noqa: F401
+                                 EXPERIENCE_WIRE_VERSIONS, RESERVATION_HORIZON_S, STATE_DIM, StateFeatures,
+                                 experience_records)
 
 SCHEMA_VERSION = 2  # 2: run ids on clocks and rounds (a fleet mixing versions is refused by the codec)
-STATE_DIM = 24
 _F32 = np.dtype("<f4")
 
 
@@ -81,32 +83,7 @@ Count = Annotated[int, Field(ge=0)]
 
 # ------------------------------------------------------------------------------------ messages
 
-# Experience travels in a fixed binary record, not msgpack: it is the one message sent per vehicle per step.
-EXPERIENCE_MARKER = 0xC1  # a byte msgpack never uses: an older (msgpack) receiver refuses it as invalid msgpack
-EXPERIENCE_WIRE_VERSION = 1  # the paper's state layout; the reservation layout travels as version 2
-EXPERIENCE_WIRE_VERSIONS = {"paper": 1, "reservation": 2}  # by `state.features`: a mixed fleet is refused
-StateFeatures = Literal["paper", "reservation"]  # which state a model reads (`state.features` of the config)
-RESERVATION_HORIZON_S = 15.0  # reservation layout: a slot further ahead than this reads as this far
-EXPERIENCE_VALUES = STATE_DIM + 2  # the state, the rule's action, the selection loss (NaN: none, no model yet)
-EXPERIENCE_RECORD = np.dtype([
-    ("marker", "u1"), ("version", "u1"), ("model_version", "<u4"), ("sim_time", "<f8"),
-    ("values", "<f4", (EXPERIENCE_VALUES,)),
-])  # 118 bytes for 104 bytes of float32 content; intersection and vehicle id are in the key
-
-
-def experience_records(states: np.ndarray, rule_actions: np.ndarray, losses: np.ndarray | None, sim_time: float,
-                       model_version: int, features: str = "paper") -> np.ndarray:
-    """n experience records (one vehicle step each) of :data:`EXPERIENCE_RECORD`; ``losses`` None: no model yet;
-    the version byte says which state layout (`features`) the states have."""
-    states = np.asarray(states, dtype=np.float32).reshape(-1, STATE_DIM)
-    n = states.shape[0]
-    records = np.zeros(n, dtype=EXPERIENCE_RECORD)
-    records["marker"], records["version"] = EXPERIENCE_MARKER, EXPERIENCE_WIRE_VERSIONS[features]
-    records["model_version"], records["sim_time"] = model_version, sim_time
-    records["values"][:, :STATE_DIM] = states
-    records["values"][:, STATE_DIM] = rule_actions
-    records["values"][:, STATE_DIM + 1] = np.nan if losses is None else losses
-    return records
+# The experience record, its columns and the state it carries are common.state_layout's (re-exported here).
 
 
 class ExperienceBatch(_Wire):
@@ -133,7 +110,7 @@ class EdgeModel(_Wire):
     version: Count
     global_version: Count = 0  # the global model these weights start from (or are): vehicles drive the newest
     weights: WireWeights
-    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    state_features: StateFeatures = DEFAULT_FEATURES  # the state layout the weights read
     signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
@@ -194,7 +171,7 @@ class RoundStart(_Wire):
     deadline_s: Annotated[float, Field(gt=0)]
     strategy: Annotated[str, Field(min_length=1)]
     global_version: Count
-    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    state_features: StateFeatures = DEFAULT_FEATURES  # the state layout the weights read
     signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
@@ -209,7 +186,7 @@ class LocalUpdate(_Wire):
     samples: Count
     train_loss: NonNeg
     steps: Count
-    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    state_features: StateFeatures = DEFAULT_FEATURES  # the state layout the weights read
     signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 
@@ -221,7 +198,7 @@ class GlobalModel(_Wire):
     version: Count
     weights: WireWeights
     strategy: Annotated[str, Field(min_length=1)]
-    state_features: StateFeatures = "reservation"  # the state layout the weights read (the config default)
+    state_features: StateFeatures = DEFAULT_FEATURES  # the state layout the weights read
     signature: bytes | None = Field(None, min_length=64, max_length=64)  # Ed25519 of the signer (common/signing.py)
 
 

@@ -7,15 +7,11 @@ names and shapes every weight set must match, the initial weights (:func:`initia
 the aggregator never import torch. The edge trainer trains the same network in torch
 (:mod:`edge_trainer.policy_net`; a test checks both forward passes agree).
 
-State layout (d = 24 = 6 blocks of 4, fixed by the wire format; config `state.features`): ego
-[position = signed distance to the intersection centre (m; 150 at entry, decreasing), velocity (m/s),
-acceleration (m/s²), last action (m/s²)], then neighbours × [gap = neighbour's projected position − ego
-position (m; 200 when absent), velocity, acceleration, last action]. The default layout, ``reservation``,
-has 4 neighbours and, as the last block, the ego's slot reservation [slack (m), the mean speed the slot
-asks for (m/s), time to the slot (s), 1 if it holds one] (`vehicle_interactor.cyber_lane.
-reservation_features`), what the default expert decides from; the paper's layout, ``paper``, has 5
-neighbours. The network divides its input by :data:`FEATURE_SCALE` (a fixed constant, the same for
-both layouts, not trained and not part of the wire weights) so every feature is O(1).
+Its input is one state of :mod:`common.state_layout`: by default (``state.features = reservation``) the
+ego, its 4 nearest cyber-lane neighbours and the ego's slot reservation, or with ``paper`` the ego and 5
+neighbours; d = 24 either way, so the network is the same. It divides its input by
+:data:`~common.state_layout.FEATURE_SCALE` (fixed constants, not trained and not part of the wire
+weights) so every feature is O(1); a model file says which layout its weights read.
 """
 
 from __future__ import annotations
@@ -25,13 +21,10 @@ from collections.abc import Mapping
 import numpy as np
 
 from common.codec import check_shapes, wire_to_arrays
-from common.messages import STATE_DIM, WireWeights
+from common.messages import WireWeights
+from common.state_layout import ACTION_SCALE, FEATURE_SCALE, STATE_DIM  # noqa: F401 (re-exported for the policies)
 
-ACTION_SCALE = 3.0  # = a_max = −a_min (m/s²)
 LAYER_NORM_EPS = 1e-5
-_VEHICLE_SCALE = (150.0, 13.0, 3.0, 3.0)  # position or gap (m), velocity (m/s), acceleration, action (m/s²)
-FEATURE_SCALE = np.tile(np.asarray(_VEHICLE_SCALE, dtype=np.float32), STATE_DIM // len(_VEHICLE_SCALE))
-FEATURE_SCALE.setflags(write=False)
 
 
 def expected_shapes(hidden: int = 64) -> dict[str, tuple[int, ...]]:

@@ -2,10 +2,11 @@
 
 The codec (:mod:`common.codec`) proves a payload is a well-formed DUCF message with finite floats; this
 module proves its values are *plausible* for the configured world: actions within the physical
-limits, states within the geometry, times, counts, densities and weights within the bounds of
-``[limits]``. Every check returns a short, fixed reason code (``None``: fine), so refusals can be
-counted per kind and reason without the counter growing with what a peer sends. A message that fails
-is refused, never clipped into use (docs/DESIGN-CHOICES.md, "Trust boundary").
+limits, states within the geometry (:func:`common.state_layout.plausible_bounds`), times, counts,
+densities and weights within the bounds of ``[limits]``. Every check returns a short, fixed reason
+code (``None``: fine), so refusals can be counted per kind and reason without the counter growing
+with what a peer sends. A message that fails is refused, never clipped into use
+(docs/DESIGN-CHOICES.md, "Trust boundary").
 
 Stateful rules (a clock that must not run backwards, rounds of one aggregator run) live with the
 daemon that holds the state; they use the same reason codes and counter.
@@ -19,10 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import DUCFConfig
-from common.messages import (RESERVATION_HORIZON_S, STATE_DIM, Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Snapshot,
-                             Threshold)
+from common.messages import Clock, EdgeMetrics, EdgeModel, GlobalModel, LocalUpdate, RoundStart, Snapshot, Threshold
+from common.state_layout import ACTION_SCALE, STATE_DIM, plausible_bounds, record_columns
 
-FEATURES = 4  # per vehicle in the state: position (ego) or gap (neighbour), velocity, acceleration, last action
 MAX_COUNT = 2**40  # versions, steps and counters: far beyond any real run, far below float/int trouble
 _TOL = 1e-3  # float32 rounding at the limits
 ROW_REASONS = ("state_out_of_range", "rule_action_out_of_range", "sim_time_out_of_range", "loss_out_of_range")
@@ -33,11 +33,11 @@ class Bounds:
     """Every limit a received value is held to, derived once from a config."""
 
     state_features: str  # the state layout models must read (`state.features`)
-    state_low: np.ndarray  # (24,)
+    state_low: np.ndarray  # (24,): common.state_layout.plausible_bounds, widened by float32 rounding
     state_high: np.ndarray
     action_low: float
     action_high: float
-    max_loss: float  # (π(s) − a)² with π ∈ [−3, 3] (tanh × 3) and a within the action limits
+    max_loss: float  # (π(s) − a)² with π ∈ [−ACTION_SCALE, ACTION_SCALE] (3·tanh) and a within the action limits
     max_sim_time: float
     max_density: float
     max_samples: int
@@ -45,26 +45,17 @@ class Bounds:
     max_weight_abs: float
     max_deadline_s: float
     v_max: float
-    lane_length: float = 150.0
-    conflict_offset: float = 5.0
+    lane_length: float
+    conflict_offset: float
 
     @classmethod
     def from_config(cls, cfg: DUCFConfig) -> "Bounds":
         w, lim = cfg.world, cfg.limits
-        reach = w.lane_length + 4 * w.conflict_offset  # farthest projected gap on a cyber lane
-        ego = [-(w.conflict_offset + w.v_max * w.dt), 0.0, w.a_min, w.a_min], [w.lane_length, w.v_max, w.a_max, w.a_max]
-        neighbour = [-reach, 0.0, w.a_min, w.a_min], [max(reach, cfg.state.pad_gap), w.v_max, w.a_max, w.a_max]
-        n = STATE_DIM // FEATURES - 1
-        low, high = ego[0] + neighbour[0] * n, ego[1] + neighbour[1] * n
-        if cfg.state.features == "reservation":  # the last block is the slot (cyber_lane.reservation_features)
-            horizon = RESERVATION_HORIZON_S
-            low[-FEATURES:], high[-FEATURES:] = [-w.lane_length, 0.0, 0.0, 0.0], [w.v_max * horizon, 2 * w.v_max, horizon, 1.0]
-        low = np.array(low, dtype=np.float64) - _TOL
-        high = np.array(high, dtype=np.float64) + _TOL
+        low, high = plausible_bounds(w, cfg.state.pad_gap, cfg.state.features)
         reach_a = max(abs(w.a_min), abs(w.a_max))
-        return cls(cfg.state.features, low, high, w.a_min - _TOL, w.a_max + _TOL, (3.0 + reach_a) ** 2 + _TOL, lim.max_sim_time_s,
-                   lim.max_density, cfg.store.max_records, cfg.federation.local_steps, lim.max_weight_abs,
-                   lim.max_deadline_s, w.v_max, w.lane_length, w.conflict_offset)
+        return cls(cfg.state.features, low - _TOL, high + _TOL, w.a_min - _TOL, w.a_max + _TOL,
+                   (ACTION_SCALE + reach_a) ** 2 + _TOL, lim.max_sim_time_s, lim.max_density, cfg.store.max_records,
+                   cfg.federation.local_steps, lim.max_weight_abs, lim.max_deadline_s, w.v_max, w.lane_length, w.conflict_offset)
 
 
 def experience_row_problems(b: Bounds, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray,
@@ -96,10 +87,8 @@ def _counts_problem(*counts: int) -> str | None:
 
 
 def experience_record_problems(b: Bounds, records: np.ndarray) -> np.ndarray:
-    """:func:`experience_row_problems` of :data:`~common.messages.EXPERIENCE_RECORD` records (vectorized)."""
-    values = records["values"]
-    return experience_row_problems(b, values[:, :STATE_DIM], values[:, STATE_DIM], records["sim_time"],
-                                   values[:, STATE_DIM + 1])
+    """:func:`experience_row_problems` of :data:`~common.state_layout.EXPERIENCE_RECORD` records (vectorized)."""
+    return experience_row_problems(b, *record_columns(records))
 
 
 def threshold_problem(b: Bounds, msg: Threshold) -> str | None:

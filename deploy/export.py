@@ -8,8 +8,8 @@ computes with (`common.policy.inference_constants`, the input scaling folded int
                   → Gemm(w3, b3) → Tanh → Mul(3) → acceleration [n, 1]
 
 so any ONNX runtime drives a vehicle like DUCF's own interactor (a test holds onnxruntime's actions
-within 1e-5 of NumpyPolicy's on 10,000 states). The state layout, model version and hidden width go
-into the graph's metadata. Opset 17 (the first with LayerNormalization) by default.
+within 1e-5 of NumpyPolicy's on 10,000 states). The state layout (`common.state_layout`: its name and
+the name of each of the 24 input columns), model version and hidden width go into the graph's metadata. Opset 17 (the first with LayerNormalization) by default.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import onnx
 import typer
 from onnx import TensorProto, helper, numpy_helper
 
-from common.messages import STATE_DIM
-from common.policy import ACTION_SCALE, FEATURE_SCALE, LAYER_NORM_EPS, checked_arrays, inference_constants
+from common.policy import LAYER_NORM_EPS, checked_arrays, inference_constants
+from common.state_layout import ACTION_SCALE, FEATURE_SCALE, LAYOUTS, STATE_DIM, feature_names
 from common.runtime import fail
 
 log = logging.getLogger("ducf.export")
@@ -68,6 +68,8 @@ def policy_graph(arrays: dict[str, np.ndarray], opset: int = OPSET, metadata: di
     model.ir_version = min(model.ir_version, 9)  # readable by onnxruntime releases from 1.16 on
     meta = {"hidden": str(hidden), "feature_scale": " ".join(f"{v:g}" for v in FEATURE_SCALE),
             "input_scaling": "folded into fc1 (W1 / feature_scale)", **(metadata or {})}
+    if meta.get("state_features") in LAYOUTS:  # what each input column is, for any runtime's user
+        meta["state_feature_names"] = " ".join(feature_names(meta["state_features"]))
     helper.set_model_props(model, meta)
     onnx.checker.check_model(model, full_check=True)
     return model

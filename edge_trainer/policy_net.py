@@ -1,6 +1,7 @@
 """The policy of :mod:`common.policy` as a torch module, for training on the edge (the only tier with torch).
 
-Same names, shapes, input scaling and output as :class:`common.policy.NumpyPolicy`; a test checks that
+Same names, shapes, input scaling (:data:`common.state_layout.FEATURE_SCALE`) and output
+(:data:`~common.state_layout.ACTION_SCALE`·tanh) as :class:`common.policy.NumpyPolicy`; a test checks that
 their forward passes agree.
 """
 
@@ -13,8 +14,9 @@ import torch
 from torch import nn
 
 from common.codec import check_shapes, weights_to_wire, wire_to_arrays
-from common.messages import STATE_DIM, WireWeights
-from common.policy import ACTION_SCALE, FEATURE_SCALE, LAYER_NORM_EPS, expected_shapes, initial_arrays
+from common.messages import WireWeights
+from common.policy import LAYER_NORM_EPS, expected_shapes, initial_arrays
+from common.state_layout import ACTION_SCALE, FEATURE_SCALE, STATE_DIM
 
 
 class PolicyNet(nn.Module):

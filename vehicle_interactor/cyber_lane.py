@@ -2,6 +2,7 @@
 
 For an ego vehicle on lane i, every vehicle on i and on the two lanes crossing i is placed on i's
 *cyber lane*: a crossing vehicle keeps its signed distance to the conflict point it shares with ego.
+The state's blocks and sizes are :mod:`common.state_layout`'s; this module fills them.
 All functions are vectorized over (intersection, lane, slot) and do no I/O.
 """
 
@@ -11,11 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.messages import RESERVATION_HORIZON_S
+from common.state_layout import DEFAULT_PAD_GAP, FEATURES_PER_VEHICLE, NEIGHBOURS, RESERVATION_HORIZON_S
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, PROJECTION_SIGN, SOURCE_CP_SIGN
-
-FEATURES_PER_VEHICLE = 4  # position (or gap), velocity, acceleration, last action
 
 
 @dataclass
@@ -113,8 +112,8 @@ def cyber_lane_neighbors(view: CyberLane, n: int) -> tuple[np.ndarray, np.ndarra
 def cyber_lane_state(
     fleet: Fleet,
     offset: float,
-    n_neighbors: int = 5,
-    pad_gap: float = 200.0,
+    n_neighbors: int = NEIGHBOURS,
+    pad_gap: float = DEFAULT_PAD_GAP,
     arrival_time_filter: float | None = None,
     view: CyberLane | None = None,
 ) -> np.ndarray:
@@ -140,7 +139,7 @@ def cyber_lane_state(
 
 
 def reservation_features(plan_time: np.ndarray, position: np.ndarray, now: float, offset: float, v_max: float) -> np.ndarray:
-    """The ego's slot reservation as one 4-value block, (N, 4) float32: [slack = v_max·R − D (m), the mean
+    """The ego's slot reservation as the reservation layout's last block, (N, 4) float32: [slack = v_max·R − D (m), the mean
     speed D/R the slot asks for (m/s), R (s), 1 if it holds a slot ahead], with D its distance to its first
     conflict point and R = plan_time − now; zeros once the slot is passed or with none (the paper rule).
 

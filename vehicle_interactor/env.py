@@ -19,8 +19,8 @@ is empty only when the episode is over: after ``max_cycles`` world steps past th
 ``config.episode_seconds`` = 60 s), when every remaining agent is ``truncated``.
 
 **Observation.** The configured state (``state.features``: ``reservation`` by default, or ``paper``),
-24 float32 in the layout of `common.policy` (ego, then neighbours or the slot reservation); the
-bounds of the Box are :func:`state_bounds`. A vehicle that exits is given the observation it last acted
+24 float32 in the layout of `common.state_layout` (ego, then neighbours and, by default, the slot
+reservation); the bounds of the Box are :func:`state_bounds`. A vehicle that exits is given the observation it last acted
 on (it has no next state; bootstrapping must stop there — it is ``terminated``).
 
 **Action.** The acceleration, Box(a_min, a_max, (1,)) from ``config.world``; the world clips what lies
@@ -49,11 +49,10 @@ from collections.abc import Mapping
 import numpy as np
 
 from common.config import DUCFConfig, RewardParams, WorldParams, load_config
-from common.messages import RESERVATION_HORIZON_S, STATE_DIM
-from vehicle_interactor.cyber_lane import FEATURES_PER_VEHICLE
+from common.state_layout import observed_bounds
 from vehicle_interactor.geometry import lane_xy
 from vehicle_interactor.physics import nearest_distance
-from vehicle_interactor.world import ENGINES, StepExperience, StepOutcome, World
+from vehicle_interactor.world import DEFAULT_ENGINE, ENGINES, StepExperience, StepOutcome, World
 
 try:
     import gymnasium
@@ -77,25 +76,10 @@ def agent_name(vehicle_id: int) -> str:
 
 
 def state_bounds(config: DUCFConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), float32 (24,): the range of every state feature the world can produce.
-
-    Ego: position in [exit, entry] (a vehicle past the exit is no longer observed), velocity in
-    [v_min, v_max], effective acceleration and last action in [a_min, a_max]. A neighbour's gap is a
-    projected position (±2·offset for a crossing lane) minus ego's, so |gap| ≤ lane_length + 3·offset,
-    or the pad; its velocity is 0 when absent. The reservation block (``state.features = reservation``)
-    is [slack ∈ [−(lane_length − offset), v_max·horizon], mean speed ∈ [0, 2·v_max], R ∈ [0, horizon], flag]."""
-    w, s = config.world, config.state
-    reach = w.lane_length + 3 * w.conflict_offset
-    ego = ([w.exit_position, w.v_min, w.a_min, w.a_min], [w.lane_length, w.v_max, w.a_max, w.a_max])
-    neighbour = ([min(-reach, s.pad_gap), 0.0, w.a_min, w.a_min], [max(reach, s.pad_gap), w.v_max, w.a_max, w.a_max])
-    blocks = [ego] + [neighbour] * s.n_neighbors
-    if s.features == "reservation":
-        h = RESERVATION_HORIZON_S
-        blocks[-1] = ([-(w.lane_length - w.conflict_offset), 0.0, 0.0, 0.0], [w.v_max * h, 2 * w.v_max, h, 1.0])
-    low = np.concatenate([np.asarray(b[0], dtype=np.float32) for b in blocks])
-    high = np.concatenate([np.asarray(b[1], dtype=np.float32) for b in blocks])
-    assert low.size == STATE_DIM == FEATURES_PER_VEHICLE * (1 + s.n_neighbors)
-    return low, high
+    """(low, high), float32 (24,): the range of every state value the world can produce, for the configured
+    layout (:func:`common.state_layout.observed_bounds` says why each bound is what it is)."""
+    low, high = observed_bounds(config.world, config.state.pad_gap, config.state.features)
+    return low.astype(np.float32), high.astype(np.float32)
 
 
 def step_reward(velocity: np.ndarray, jerk: np.ndarray, min_gap: np.ndarray, new_collision: np.ndarray,
@@ -214,7 +198,7 @@ class IntersectionParallelEnv(ParallelEnv):
     metadata = {"name": "ducf_intersection_v0", "render_modes": ["rgb_array"], "render_fps": 10, "is_parallelizable": True}
 
     def __init__(self, config: DUCFConfig | None = None, density: float = 1200.0, episode_seconds: float | None = None,
-                 warmup_seconds: float = 0.0, engine: str = "compiled", render_mode: str | None = None) -> None:
+                 warmup_seconds: float = 0.0, engine: str = DEFAULT_ENGINE, render_mode: str | None = None) -> None:
         self.config = config if config is not None else load_config()
         _check_common(density, engine, render_mode, self.metadata["render_modes"])
         if warmup_seconds < 0:

@@ -30,7 +30,7 @@ from common.config import DUCFConfig, load_config
 from vehicle_interactor.env import (EGO_COLOUR, _check_common, _info, _rows, agent_name, next_world_seed,
                                     outcome_rewards, render_world, state_bounds)
 from vehicle_interactor.rule import mix_actions
-from vehicle_interactor.world import StepExperience, World
+from vehicle_interactor.world import DEFAULT_ENGINE, StepExperience, World
 
 OTHERS = ("rule", "model", "model+rule")
 NO_ENTRY_SECONDS = 3600.0  # reset gives up when no vehicle enters for this long (a density near 0)
@@ -53,7 +53,7 @@ class IntersectionEnv(gymnasium.Env):
 
     def __init__(self, config: DUCFConfig | None = None, density: float = 1200.0, warmup_seconds: float = 20.0,
                  others: str = "rule", others_model: Callable[[np.ndarray], np.ndarray] | str | Path | None = None,
-                 engine: str = "compiled", render_mode: str | None = None, max_episode_seconds: float = 60.0) -> None:
+                 engine: str = DEFAULT_ENGINE, render_mode: str | None = None, max_episode_seconds: float = 60.0) -> None:
         self.config = config if config is not None else load_config()
         _check_common(density, engine, render_mode, self.metadata["render_modes"])
         if others not in OTHERS:

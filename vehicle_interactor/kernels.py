@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 
 from common.config import DUCFConfig
+from common.state_layout import FEATURES_PER_VEHICLE
 from vehicle_interactor.geometry import CYBER_LANE_SOURCES, EGO_CP_SIGN, FIRST_CROSS, PROJECTION_SIGN, SECOND_CROSS, SOURCE_CP_SIGN
 from vehicle_interactor.rule import earliest_arrival, latest_arrival
 
@@ -327,7 +328,7 @@ def observe(active, position, velocity, acceleration, last_action, plan_time, no
                 if active[b, lane, j]:
                     n_egos += 1
     egos = np.empty((3, n_egos), dtype=np.int64)
-    width = 4 * (1 + n_neighbors)
+    width = FEATURES_PER_VEHICLE * (1 + n_neighbors)
     state = np.empty((n_egos if want_state else 0, width), dtype=np.float32)
     rule = np.zeros(n_egos)
     front_back = np.empty((n_egos if paper else 0, 7))
@@ -421,7 +422,7 @@ def observe(active, position, velocity, acceleration, last_action, plan_time, no
                     state[row, 2] = acceleration[b, lane, slot]
                     state[row, 3] = last_action[b, lane, slot]
                     for i in range(n_neighbors):
-                        o = 4 * (1 + i)
+                        o = FEATURES_PER_VEHICLE * (1 + i)
                         if i < n_top and ((top_key[i] >> bits) << bits) < inf_key:
                             c = top_cand[i]
                             state[row, o] = c_proj[c] - ego_pos

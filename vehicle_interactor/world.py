@@ -6,11 +6,14 @@ controlled vehicle's state and the rule's action), the driving mode's choice of 
 PettingZoo and Gymnasium environments of `vehicle_interactor.env`) can give some vehicles their
 accelerations through the same action path as the driving modes. Everything heavy is a pure function
 over (intersection, lane, slot) arrays from this package (`cyber_lane`, `rule`, `physics`, `metrics`);
-the World only keeps the state. Two engines step it: ``numpy`` calls those functions (the reference,
-easy to read), ``compiled`` calls their compiled equivalents in `kernels`, which give the same results
-bit for bit in a fraction of the time (tests/unit/test_kernels.py). A World built directly (experiments,
-benchmarks, `ducf sim`/`eval`) defaults to ``compiled``; the vehicle daemon takes `vehicle.engine` from
-its config, whose default is ``numpy`` (a smaller process: numba is never imported).
+the World only keeps the state. Each vehicle's state has the layout of `common.state_layout`
+(`state.features`). Two engines step it: ``numpy`` calls those functions (the reference, easy to read),
+``compiled`` calls their compiled equivalents in `kernels`, which give the same results bit for bit in a
+fraction of the time (tests/unit/test_kernels.py). A World steps :data:`DEFAULT_ENGINE` (``compiled``)
+unless told otherwise, so `ducf sim`/`eval`, the experiments, the benchmarks and the environments run
+compiled; the one caller that says otherwise is the vehicle daemon, which passes its config's
+`vehicle.engine`, ``numpy`` by default (a smaller process: numba is never imported;
+docs/DESIGN-CHOICES.md, "Engine of the vehicle interactor.").
 """
 
 from __future__ import annotations
@@ -20,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import DUCFConfig
-from common.messages import STATE_DIM
+from common.config import ENGINES, DUCFConfig
+from common.state_layout import FEATURES_PER_VEHICLE, STATE_DIM
 from vehicle_interactor.arrivals import ArrivalProcess
-from vehicle_interactor.cyber_lane import FEATURES_PER_VEHICLE, FrontBack, cyber_lane, cyber_lane_state, reservation_features
+from vehicle_interactor.cyber_lane import FrontBack, cyber_lane, cyber_lane_state, reservation_features
 from vehicle_interactor.fleet import Fleet
 from vehicle_interactor.geometry import N_LANES
 from vehicle_interactor.metrics import Tally, count_entries, count_exits, count_new_collisions, jerk_squared, summarize
@@ -33,7 +36,7 @@ from vehicle_interactor.rule import (MODES, dagger_actions, mix_actions, model_d
 
 Model = Callable[[np.ndarray], np.ndarray]  # states (n, 24) → accelerations (n,)
 NON_CROSSING_GROUPS = ((0, 1), (2, 3))  # opposite lanes: their entries never constrain each other
-ENGINES = ("compiled", "numpy")
+DEFAULT_ENGINE = "compiled"  # of a World built in-process; the vehicle daemon passes its own `vehicle.engine`
 DRIVER_RULE, DRIVER_MODEL, DRIVER_FALLBACK = 0, 1, 2  # who chose a vehicle's action (common.messages.SNAPSHOT_DRIVERS)
 
 
@@ -79,7 +82,7 @@ class _Pending:
 class World:
     """Intersections b = 0…B−1 at `densities[b]` veh/lane/hour; intersection b draws from seed (seed, b),
     or from (seeds[b], 0) when `seed` is a sequence, so one batch reproduces the same runs one by one.
-    `engine` picks the compiled kernels (default) or the numpy reference; both give the same runs."""
+    `engine` is one of :data:`ENGINES`, :data:`DEFAULT_ENGINE` unless given; both give the same runs."""
 
     def __init__(
         self,
@@ -88,7 +91,7 @@ class World:
         seed: int | Sequence[int] = 0,
         capacity: int = 16,
         record_trajectory: bool = False,
-        engine: str = "compiled",
+        engine: str = DEFAULT_ENGINE,
     ):
         if engine not in ENGINES:
             raise ValueError(f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
