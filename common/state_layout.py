@@ -1,4 +1,4 @@
-"""The state a policy reads and the record it travels in (paper Section III-C; docs/DESIGN-CHOICES.md, "State (d = 24)").
+"""The state a policy reads and the record it travels in (paper Section III-C; docs/ARCHITECTURE.md, "State layout").
 
 A state is d = 24 float32 values, six blocks of four. The first block is the ego vehicle, the others
 come from its cyber lane (`vehicle_interactor.cyber_lane`):
