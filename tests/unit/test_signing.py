@@ -9,7 +9,7 @@ import pytest
 
 from cloud_aggregator.daemon import CloudAggregator
 from common import keys
-from common.codec import encode, weights_to_wire
+from common.codec import decode, encode, weights_to_wire
 from common.config import load_config
 from common.messages import EdgeModel, GlobalModel, LocalUpdate, RoundStart
 from common.policy import initial_arrays
@@ -111,14 +111,16 @@ def test_receivers_refuse_unsigned_and_wrongly_signed_and_replayed_messages(tmp_
 
     ca = CloudAggregator(cfg_for(tmp_path, public, signing_key=tmp_path / "keys" / "aggregator.key"), FakeSession(),
                          StopFlag(install=False))
-    update = LocalUpdate(run_id=ca.run_id, round=0, intersection="A", weights=weights(), density=300.0, samples=10,
+    update = LocalUpdate(run_id=ca.core.run_id, round=0, intersection="A", weights=weights(), density=300.0, samples=10,
                          train_loss=0.1, steps=1)
-    ca.open_round, ca.alive_trainers = 0, {"A"}
+    ca.on_alive(keys.alive(keys.ROLE_ET, "A"), True)
+    (put_round, _), trusted = ca.core.tick(0.0), TrustedKeys.load(public)  # round 0 opens, expecting A
     ca.on_update(FakeSample(keys.cloud_update("A"), encode(update)))
     ca.on_update(FakeSample(keys.cloud_update("A"), encode(sign(update, signing["trainer-B"]))))
-    assert not ca.results
+    assert not ca.core.open_round.results
     ca.on_update(FakeSample(keys.cloud_update("A"), encode(sign(update, signing["trainer-A"]))))
-    assert set(ca.results) == {"A"}
+    assert set(ca.core.open_round.results) == {"A"}
     assert ca.rejects.snapshot() == {"local_update:unsigned": 1, "local_update:bad_signature": 1}
-    # what the aggregator sends is signed with its key
-    assert TrustedKeys.load(public).problem(ca.global_message(0)) is None
+    # what the aggregator sends is signed with its key: the round start, and the model its queryable answers
+    assert trusted.problem(decode(put_round.payload, RoundStart)) is None
+    assert trusted.problem(decode(ca.core.answer_model(), GlobalModel)) is None

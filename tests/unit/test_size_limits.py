@@ -94,7 +94,7 @@ def test_key_chunks_that_are_no_id_are_counted_by_the_aggregator(tmp_path):
     ca.on_update(FakeSample("ducf/cloud/update/a.b", b"x"))
     ca.on_alive("ducf/alive/trainer/" + "t" * 100, True)
     assert ca.rejects.snapshot() == {"alive:bad_key": 1, "local_update:bad_key": 1}
-    assert not ca.alive_trainers
+    assert not ca.core.trainers.alive
 
 
 def test_a_version_2_40_global_model_cannot_stop_learning_on_the_road(tmp_path):

@@ -16,13 +16,14 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cloud_aggregator.checkpoint import Checkpoint, save_checkpoint
 from cloud_aggregator.daemon import CloudAggregator
 from common import keys
 from common.bus import Message
 from common.codec import encode, weights_to_wire
 from common.config import load_config
 from common.messages import EXPERIENCE_RECORD, Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
-from common.policy import expected_shapes
+from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag
 from common.validation import Bounds, experience_row_problems
 from common.wire_limits import limits_from_config
@@ -152,14 +153,28 @@ def test_trainer_takes_only_rounds_of_its_run_within_a_step(tmp_path, rounds):
 
 # ------------------------------------------------------------------------------ cloud aggregator
 
+def aggregator_in_round(cfg, round_: int, trainers: list[str]) -> CloudAggregator:
+    """An aggregator of run RUN whose round ``round_`` is open, expecting ``trainers``: resumed from a
+    checkpoint of the round before, the trainers' tokens seen, one tick of the core."""
+    Path(cfg.federation.checkpoint_dir).mkdir(parents=True, exist_ok=True)
+    (Path(cfg.federation.checkpoint_dir) / "run_id").write_text(RUN + "\n")
+    if round_ > 0:
+        save_checkpoint(cfg.federation.checkpoint_dir, Checkpoint(round_ - 1, initial_arrays(0), "density", round_))
+    ca = CloudAggregator(cfg, FakeSession(), StopFlag(install=False))
+    for x in trainers:
+        ca.on_alive(keys.alive(keys.ROLE_ET, x), True)
+    ca.core.tick(0.0)
+    assert ca.core.open_round.number == round_ and ca.core.open_round.expected == set(trainers)
+    return ca
+
+
 @SUITE
 @given(updates=st.lists(st.tuples(COUNT, st.sampled_from(["A", "B", "Z"]), EXTREME, COUNT, EXTREME, COUNT,
                                   st.sampled_from([RUN, "fedcba9876543210"]), st.sampled_from([0.1, -1.0, 1e4])),
                         max_size=8),
        edits=st.lists(PAYLOAD_EDIT, max_size=4))
 def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, updates, edits):
-    ca = CloudAggregator(config(tmp_path), FakeSession(), StopFlag(install=False))
-    ca.run_id, ca.open_round, ca.alive_trainers, ca.expected = RUN, 3, {"A", "B"}, {"A", "B"}
+    ca = aggregator_in_round(config(tmp_path), 3, ["A", "B"])
     def update(scale: float = 0.1) -> LocalUpdate:
         return LocalUpdate(run_id=RUN, round=3, intersection="A", weights=weights(scale), density=300.0, samples=10,
                            train_loss=0.1, steps=600)
@@ -170,16 +185,17 @@ def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, upd
                                               "steps": steps, "run_id": run, "weights": w[scale]}))
                 for r, x, d, n, loss, steps, run, scale in updates]
     payloads += [("A", mutate(encode(update()), *e)) for e in edits]
+    results = ca.core.open_round.results
     for x, data in payloads:
-        refused, before = ca.rejects.total(), dict(ca.results)
+        refused, before = ca.rejects.total(), dict(results)
         ca.on_update(FakeSample(keys.cloud_update(x), data))
-        assert (ca.rejects.total() == refused + 1) != (ca.results.get(x) is not before.get(x) and x in ca.results)
+        assert (ca.rejects.total() == refused + 1) != (results.get(x) is not before.get(x) and x in results)
     b = Bounds.from_config(ca.cfg)
-    for x, result in ca.results.items():
+    for x, result in results.items():
         assert x in {"A", "B"} and 0 < result.density <= b.max_density and result.samples <= b.max_samples
         assert all(np.isfinite(a).all() and np.abs(a).max() <= b.max_weight_abs for a in result.arrays.values())
-    if ca.results:
-        out = ca.strategy.aggregate_fit(ca.arrays, list(ca.results.values()), ca.cfg.federation.server_lr)
+    if results:
+        out = ca.core.strategy.aggregate_fit(ca.core.arrays, list(results.values()), ca.cfg.federation.server_lr)
         assert all(np.isfinite(a).all() for a in out.arrays.values())
 
 
@@ -238,9 +254,8 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
     cfg = config(tmp_path)
     trainer = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
     vi = VehicleInteractor(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
-    ca = CloudAggregator(cfg, FakeSession(), StopFlag(install=False))
+    ca = aggregator_in_round(cfg, 0, ["A"])
     trainer_in_run(trainer, RUN, 0)
-    ca.open_round, ca.alive_trainers = 0, {"A"}
     Sample = Message  # noqa: N806 (what the bus hands a subscriber, the payload left as the attack made it)
 
     limits = limits_from_config(cfg)
@@ -274,7 +289,7 @@ def test_every_subscriber_refuses_oversize_bombs_and_long_ids_before_they_cost_m
                 callback(payload)  # must never raise
                 assert rejects.total() == counted + 1, (what, rejects.snapshot())
         assert not trainer.inbox_vehicles and trainer.rounds.pending_round is None and trainer.rounds.pending_global is None
-        assert vi.policy is None and vi.threshold is None and not ca.results
+        assert vi.policy is None and vi.threshold is None and not ca.core.open_round.results
         for label in {**trainer.rejects.snapshot(), **vi.rejects.snapshot(), **ca.rejects.snapshot()}:
             assert label.split(":")[1] in ("oversize", "too_many_items", "not_msgpack", "wrong_kind", "wire_form", "wire_version", "schema",
                                            "not_a_map", "unknown_kind", "too_large"), label
