@@ -11,6 +11,11 @@ A restarted interactor resumes its clock at the simulated time its trainer says 
 (the first threshold it receives), under a new ``run_id`` that tells the trainer the clock restarted;
 episode numbers follow from the clock. Models and thresholds are refused, and counted per reason, when
 they fail :mod:`common.validation` or claim training on time this interactor has not yet simulated.
+
+This module is the adapter (docs/ARCHITECTURE.md, "Protocol cores — vehicle interactor"): which model
+the vehicles drive is decided by :mod:`vehicle_interactor.lineage`, whether the world may step and what
+the clock and Th are by :mod:`vehicle_interactor.pacing`; both are pure and tested alone. Here are the
+bus, the world, decoding and validation, the lock, logging and counting.
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ from common.runtime import StopFlag, event
 from common.signing import Signer
 from common.validation import Bounds, decode_model, edge_model_problem, global_model_problem, threshold_problem
 from common.wire_limits import limits_from_config
+from vehicle_interactor.lineage import Decision, ModelLineage
+from vehicle_interactor.pacing import TrainerPacing
 from vehicle_interactor.selection import LastUploads, adaptive_keep, novelty, select_for_upload
 from vehicle_interactor.world import World
 
@@ -74,7 +81,36 @@ class UploadCounters:
         return {v: {**r, "discarded": r["generated"] - r["uploaded"]} for v, r in self.vehicles.items()}
 
 
+def _core_field(core: str, name: str, doc: str, *, settable: bool = False) -> property:
+    """An attribute of the interactor that is one of its core's (stats, tests and benchmarks read it)."""
+    def get(self):
+        return getattr(getattr(self, core), name)
+
+    def put(self, value) -> None:
+        setattr(getattr(self, core), name, value)
+    return property(get, put if settable else None, doc=doc)
+
+
 class VehicleInteractor:
+    """The adapter: wires the world, the bus and the two protocol cores together.
+
+    Which model the vehicles drive is :class:`~vehicle_interactor.lineage.ModelLineage`'s; the clock, the
+    threshold and whether the world may step are :class:`~vehicle_interactor.pacing.TrainerPacing`'s.
+    The callbacks decode and validate (common.validation), offer the message to a core under the lock,
+    count its refusal or log its take, and return the core's decision (None when refused before it).
+    """
+
+    policy = _core_field("lineage", "policy", "the model the vehicles drive (None: the rule)")
+    model_version = _core_field("lineage", "model_version", "of the newest edge model taken (0: none yet)")
+    global_version = _core_field("lineage", "global_version", "the global model driven, or the one the edge model descends from")
+    model_source = _core_field("lineage", "source", '"edge", "global" or "file": where the model driven came from')
+    trainer_alive = _core_field("lineage", "trainer_alive", "whether the trainer's liveliness token is up")
+    threshold = _core_field("pacing", "threshold", "the trainer's newest Th (None: upload everything)")
+    trained_sim_time = _core_field("pacing", "trained_sim_time", "simulated time the trainer says it has trained on")
+    trainer_seen = _core_field("pacing", "trainer_seen", "a threshold has been taken")
+    resumed = _core_field("pacing", "resumed", "the clock has been set from the trainer's first threshold")
+    sim_clock = _core_field("pacing", "sim_clock", "simulated seconds over all episodes (benchmarks set it)", settable=True)
+
     def __init__(self, cfg: DUCFConfig, bus: Bus, intersection: str, density: float, stop: StopFlag):
         self.cfg, self.bus, self.intersection, self.density, self.stop = cfg, bus, keys.check_id(intersection), density, stop
         self.rejects = RejectCounter(log, limits_from_config(cfg))
@@ -83,116 +119,93 @@ class VehicleInteractor:
         self.shapes = expected_shapes(cfg.learning.hidden)
         self.run_id = secrets.token_hex(8)  # new each start: tells the trainer our clock restarted
         self.counters = UploadCounters(cfg.limits.max_tracked_vehicles)
-        self.policy: NumpyPolicy | None = None
-        self.model_version = 0  # of the newest edge model taken (0: none yet)
-        self.global_version = 0  # the global model we drive, or the one our edge model descends from
-        self.model_source: str | None = None  # "edge", "global" or "file": where the model we drive came from
-        self.trainer_alive = False
-        self._global_lookup_due = True
-        self._last_global_lookup = -1e9
+        self.lineage = ModelLineage(cfg.limits.max_version_step)
+        self.pacing = TrainerPacing(cfg.learning.max_lead_s, cfg.limits.clock_slack_s, learn=cfg.vehicle.learn)
         self.shield_totals = [0, 0, 0]  # mode dagger: model-driven vehicle steps, vehicle steps, shield take-overs
         self.last_uploads = LastUploads(STATE_DIM)  # adaptive selection: what each vehicle of the episode last sent
-        self.threshold: float | None = None
-        self.trained_sim_time = 0.0
-        self.trainer_seen = False
-        self.resumed = False  # the clock has been set from the trainer's first threshold
-        self.sim_clock = 0.0  # simulated seconds over all episodes: the experience clock the trainer paces on
         self.step_count = 0
         self.episodes_done: deque[dict] = deque(maxlen=KEEP_RECORDS)  # the newest episodes' metrics (stats)
         self.snapshot_publisher = None  # declared in run(): its matching status says whether anyone watches
         self.snapshots_sent = 0
         self._next_snapshot = 0.0
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the cores are touched by the bus's callbacks and the world's loop
         if cfg.vehicle.model_file:
             self.load_model_file(cfg.vehicle.model_file)
 
     def load_model_file(self, path: str) -> None:
         """Start from a model file; ValueError (exit 2) when it is unreadable, invalid or for another state layout."""
         msg, arrays = load_checked(path, self.bounds, self.cfg.learning.hidden)
-        self.policy, self.global_version, self.model_source = NumpyPolicy(arrays, self.cfg.learning.hidden), global_version_of(msg), "file"
+        with self._lock:
+            self.lineage.start_from_file(global_version_of(msg), NumpyPolicy(arrays, self.cfg.learning.hidden))
         event(log, "model_loaded", path=str(path), global_version=self.global_version)
 
     # ------------------------------------------------------------------ inputs from the trainer and the cloud
-    def on_model(self, payload) -> None:
+    def on_model(self, payload) -> Decision | None:
         got = decode_model(self.rejects, payload, EdgeModel, "edge_model", self.shapes,
                            lambda m, a: "wrong_intersection" if m.intersection != self.intersection
                            else self.signer.problem(m) or edge_model_problem(self.bounds, m, a))
         if got is None:
-            return
+            return None
         msg, arrays = got
-        problem = None
         policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
         with self._lock:
-            # the first model may have any version (we may have restarted); later ones move on in bounded steps,
-            # so a forged huge version cannot pin us to it
-            step = self.cfg.limits.max_version_step
-            if self.model_source == "edge" and msg.version > self.model_version + step:
-                problem = "version_out_of_step"
-            elif self.model_source is not None and msg.global_version > self.global_version + step:
-                problem = "version_out_of_step"
-            elif msg.global_version < self.global_version:
-                problem = "older_global"  # we drive a newer global model than this one starts from
-            elif msg.version >= self.model_version or self.model_source != "edge":
-                self.policy, self.model_version, self.global_version = policy, msg.version, msg.global_version
-                self.model_source = "edge"
-        if problem is not None:
-            return self.rejects.refuse("edge_model", problem, f"version={msg.version} have={self.model_version}")
-        event(log, "model_received", version=msg.version, global_version=msg.global_version)
+            have = self.lineage.model_version
+            decision = self.lineage.offer_edge(msg.version, msg.global_version, policy)
+        if decision.refused:
+            self.rejects.refuse("edge_model", decision.reason, f"version={msg.version} have={have}")
+        elif decision.taken:
+            event(log, "model_received", version=msg.version, global_version=msg.global_version)
+        return decision
 
-    def on_global(self, payload) -> None:
+    def on_global(self, payload) -> Decision | None:
         """The cloud's global model: driven only while no trainer of ours is alive (a deployment, or a trainer
-        down); with a trainer up, the trainer adopts it and passes it on as its edge model."""
-        if self.trainer_alive:
-            return
+        down); with a trainer up, the trainer adopts it and passes it on as its edge model (not even decoded)."""
+        if not self.lineage.takes_globals:
+            return None
         got = decode_model(self.rejects, payload, GlobalModel, "global_model", self.shapes,
                            lambda m, a: self.signer.problem(m) or global_model_problem(self.bounds, m, a))
         if got is None:
-            return
+            return None
         msg, arrays = got
-        problem = None
-        taken = False
+        policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
         with self._lock:
-            if self.model_source is not None and msg.version > self.global_version + self.cfg.limits.max_version_step:
-                problem = "version_out_of_step"
-            elif msg.version > self.global_version or self.policy is None:
-                self.policy = NumpyPolicy(arrays, hidden=self.cfg.learning.hidden)
-                self.global_version, self.model_source, taken = msg.version, "global", True
-        if problem is not None:
-            return self.rejects.refuse("global_model", problem, f"version={msg.version} have={self.global_version}")
-        if taken:
+            have = self.lineage.global_version
+            decision = self.lineage.offer_global(msg.version, policy)
+        if decision.refused:
+            self.rejects.refuse("global_model", decision.reason, f"version={msg.version} have={have}")
+        elif decision.taken:
             event(log, "global_model_received", round=msg.round, global_version=msg.version)
+        return decision
 
     def on_trainer_alive(self, key: str, up: bool) -> None:
-        self.trainer_alive = up
-        if not self.trainer_alive:
-            self._global_lookup_due = True
+        with self._lock:
+            self.lineage.trainer_up(up)
 
     def look_up_global(self) -> None:
         """With no trainer alive, ask the aggregator for its newest global model (at most every 2 s)."""
         now = time.monotonic()
-        if self.trainer_alive or not self._global_lookup_due or now - self._last_global_lookup < 2.0:
-            return
-        self._last_global_lookup = now
+        with self._lock:
+            if not self.lineage.global_lookup_due(now):
+                return
         payload = get_latest(self.bus, keys.cloud_model(), timeout_s=0.5)
+        with self._lock:
+            self.lineage.global_looked_up(now, answered=payload is not None)
         if payload is not None:
-            self._global_lookup_due = False
             self.on_global(payload)
 
-    def on_threshold(self, payload) -> None:
+    def on_threshold(self, payload) -> Decision | None:
         msg = self.rejects.decode(payload, Threshold, "threshold")
         if msg is None:
-            return
+            return None
         problem = "wrong_intersection" if msg.intersection != self.intersection else threshold_problem(self.bounds, msg)
-        with self._lock:
-            # a trainer's steps stand for simulated time we sent it: never more than our clock
-            if problem is None and self.resumed and msg.trained_sim_time > self.sim_clock + self.cfg.limits.clock_slack_s:
-                problem = "trained_time_ahead"
-            if problem is None:
-                self.threshold = msg.threshold
-                self.trained_sim_time = max(self.trained_sim_time, msg.trained_sim_time)
-                self.trainer_seen = True
         if problem is not None:
             self.rejects.refuse("threshold", problem, f"trained_sim_time={msg.trained_sim_time:.6g}")
+            return None
+        with self._lock:
+            decision = self.pacing.offer_threshold(msg.threshold, msg.trained_sim_time)
+        if decision.refused:
+            self.rejects.refuse("threshold", decision.reason, f"trained_sim_time={msg.trained_sim_time:.6g}")
+        return decision
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -240,8 +253,9 @@ class VehicleInteractor:
             if i % 20 == 0:
                 self.look_up_global()
             with self._lock:
-                policy, version, threshold = self.policy, self.model_version, self.threshold
-                share = min(1.0, self.global_version / self.cfg.learning.dagger_rounds)
+                lineage = self.lineage
+                policy, version, threshold = lineage.policy, lineage.model_version, self.pacing.threshold
+                share = min(1.0, lineage.global_version / self.cfg.learning.dagger_rounds)
             # a model mode drives by the rule until the first model has arrived
             mode = vc.mode if policy is not None else "rule"
             exp = world.step(mode, policy if mode != "rule" else None, want_experience=vc.learn, model_share=share)
@@ -249,7 +263,8 @@ class VehicleInteractor:
                 self.upload(exp, episode, policy, version, threshold)
             if vc.snapshot_hz > 0 and time.monotonic() >= self._next_snapshot:
                 self.publish_snapshot(world, episode)
-            self.sim_clock += dt
+            with self._lock:
+                self.pacing.advance(dt)
             self.step_count += 1
             if self.step_count % CLOCK_EVERY_STEPS == 0:
                 self.publish_clock()
@@ -286,34 +301,32 @@ class VehicleInteractor:
         self.bus.put(keys.edge_clock(self.intersection), encode(msg))
 
     def wait_for_trainer(self) -> bool:
-        """Flow control: hold until the trainer has announced itself, and while more than max_lead_s ahead
-        of it; False when stopping. max_lead_s = 0 runs free (and uploads even with no trainer listening)."""
+        """Flow control: hold while the pacing core says so (no threshold yet, or more than max_lead_s ahead
+        of the trainer); False when stopping. max_lead_s = 0 or not learning runs free."""
         self.resume_clock()
-        lead = self.cfg.learning.max_lead_s
-        if lead <= 0 or not self.cfg.vehicle.learn:
-            return not self.stop
         waited = 0
-        # before the first threshold our trainer may not be subscribed yet: what we sent would be lost
-        while not self.trainer_seen or self.sim_clock > self.trained_sim_time + lead:
+        while (reason := self.hold_reason()) is not None:
             if waited % 100 == 0:  # every 0.5 s: re-announce our clock (a trainer that joined late missed it)
                 self.publish_clock()
                 if waited:
-                    event(log, "waiting_for_trainer", logging.DEBUG, sim_clock=round(self.sim_clock, 2), trained=round(self.trained_sim_time, 2))
+                    event(log, "waiting_for_trainer", logging.DEBUG, reason=reason, sim_clock=round(self.sim_clock, 2),
+                          trained=round(self.trained_sim_time, 2))
             waited += 1
             if self.stop.wait(0.005):
                 return False
             self.resume_clock()
         return not self.stop
 
+    def hold_reason(self) -> str | None:
+        with self._lock:
+            return self.pacing.hold_reason()
+
     def resume_clock(self) -> None:
         """Once, at the first threshold: continue from the time the trainer has trained on (a restart)."""
         with self._lock:
-            if self.resumed or not self.trainer_seen:
-                return
-            self.resumed = True
-            if self.trained_sim_time > self.sim_clock:
-                event(log, "clock_resumed", sim_clock=round(self.sim_clock, 2), trained=round(self.trained_sim_time, 2))
-                self.sim_clock = self.trained_sim_time
+            jumped_from = self.pacing.resume()
+        if jumped_from is not None:
+            event(log, "clock_resumed", sim_clock=round(jumped_from, 2), trained=round(self.trained_sim_time, 2))
 
     def upload(self, exp, episode: int, policy: NumpyPolicy | None, version: int, threshold: float | None) -> None:
         losses = None

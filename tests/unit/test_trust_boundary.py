@@ -207,7 +207,9 @@ def test_aggregator_keeps_only_plausible_updates_of_its_open_round(tmp_path, upd
        edits=st.lists(PAYLOAD_EDIT, max_size=4))
 def test_vehicle_uses_only_plausible_models_and_thresholds(tmp_path, thresholds, models, edits):
     vi = VehicleInteractor(config(tmp_path), FakeSession(), "A", 300.0, StopFlag(install=False))
-    vi.sim_clock, vi.resumed = 100.0, True
+    vi.on_threshold(encode(Threshold(intersection="A", threshold=0.1, model_version=1, trained_sim_time=100.0)))
+    vi.resume_clock()  # a restarted vehicle: its clock continues at the trainer's 100 s
+    assert (vi.sim_clock, vi.resumed) == (100.0, True)
     th = raw(Threshold(intersection="A", threshold=0.1, model_version=1, trained_sim_time=50.0))
     payloads = [("th", msgpack.packb(th | {"threshold": t, "trained_sim_time": tt, "train_steps": n, "intersection": x}))
                 for t, tt, n, x in thresholds]
@@ -218,16 +220,15 @@ def test_vehicle_uses_only_plausible_models_and_thresholds(tmp_path, thresholds,
     payloads += [("model", mutate(encode(EdgeModel(intersection="A", version=2, weights=weights())), *e)) for e in edits]
     b = Bounds.from_config(vi.cfg)
     for what, data in payloads:
-        refused, policy = vi.rejects.total(), vi.policy
-        vi.threshold = "unset"
-        (vi.on_threshold if what == "th" else vi.on_model)(data)
-        taken = vi.threshold != "unset" if what == "th" else vi.policy is not policy
-        assert vi.rejects.total() - refused == (0 if taken else 1) or (what == "model" and not taken and vi.rejects.total() == refused
+        refused, policy, threshold = vi.rejects.total(), vi.policy, vi.threshold
+        decision = (vi.on_threshold if what == "th" else vi.on_model)(data)  # None: refused before the core
+        taken = decision is not None and decision.taken
+        assert (vi.policy is not policy) == (what == "model" and taken)
+        assert vi.rejects.total() - refused == (0 if taken else 1) or (what == "model" and decision.outcome == "passed_over"
+                                                                       and vi.rejects.total() == refused
                                                                        and vi.model_version > 0)  # an older version: kept ours
         if what == "th":
-            if not taken:
-                vi.threshold = None
-            assert vi.threshold is None or 0 <= vi.threshold <= b.max_loss
+            assert vi.threshold == threshold if not taken else vi.threshold is None or 0 <= vi.threshold <= b.max_loss
         assert 0 <= vi.trained_sim_time <= vi.sim_clock + vi.cfg.limits.clock_slack_s
     if vi.policy is not None:
         out = vi.policy(np.zeros((3, 24), dtype=np.float32))
