@@ -11,10 +11,10 @@ For each N, in one run on this machine:
    ``--rounds``:
    * latency: RoundStart seen here → GlobalModel of that round seen here;
    * send: RoundStart seen → the N-th update put (what this process spends encoding N updates);
-   * the aggregator's own ``rounds[].seconds`` (its --stats: RoundStart published → GlobalModel published,
-     the wait for the N updates included) and, from its JSON log, ``tail``: last ``update_received`` →
-     ``round_aggregated`` (weights, norms, aggregation, checkpoint with fsync, publication, and up to
-     20 ms of polling for the last update);
+   * the aggregator's own ``rounds[].seconds`` (its --stats: the tick of its core that starts the round →
+     the tick that closes it, the wait for the N updates included) and, from its JSON log, ``tail``: last
+     ``update_received`` → ``round_aggregated`` (up to 20 ms until the next tick, then weights, norms,
+     aggregation, checkpoint with fsync, publication);
    * updates/s = N / latency, the aggregator's peak resident memory (VmHWM) and the updates it refused
      (0 unless the synthetic ones look dishonest).
 2. The aggregator logs no pure aggregation time, so ``make_strategy(s).aggregate_fit`` is timed here, in

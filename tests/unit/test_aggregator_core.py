@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -287,3 +288,37 @@ def test_the_daemon_runs_two_rounds_over_an_in_memory_bus(tmp_path, signed):
     run_in_thread(again)  # nothing left to run: it puts the last model again and ends
     assert [(m.round, m.version) for m in models[2:]] == [(1, 2)]
     assert [t.bus.puts for t in trainers] == [{keys.cloud_update(x): 2} for x in ("A", "B")]  # one update a round each
+
+
+def test_the_daemon_gives_up_with_quorum_error_when_no_trainer_answers(tmp_path, caplog):
+    cfg = config(tmp_path, "federation.round_deadline_s=0.05", "federation.max_round_retries=1")
+    network = InMemoryNetwork()
+    silent = network.bus("trainer-A")
+    token = silent.declare_token(keys.alive(keys.ROLE_ET, "A"))  # alive, but it never sends an update
+    ca = CloudAggregator(cfg, network.bus("aggregator"), StopFlag(install=False))
+    with caplog.at_level(logging.INFO, logger="ducf.aggregator"), pytest.raises(QuorumError):
+        ca.run()
+    assert [r.getMessage() for r in caplog.records if r.getMessage() in ("round_started", "quorum_missed")] == [
+        "round_started", "quorum_missed", "round_started", "quorum_missed"]  # both misses logged before it gives up
+    assert not network.get(keys.cloud_model()) and ca.stats()["rounds"] == []
+    token.undeclare()
+
+
+def test_a_lingering_daemon_keeps_answering_for_the_model_until_stopped(tmp_path):
+    cfg = config(tmp_path, "federation.rounds=1", "federation.linger=true")
+    network = InMemoryNetwork()
+    trainer = FakeTrainer(network, "A")
+    ca = CloudAggregator(cfg, network.bus("aggregator"), StopFlag(install=False))
+    failures: list[BaseException] = []
+    thread = threading.Thread(target=lambda: _catching(ca.run, failures), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not ca.stats()["rounds"] and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.1)
+    assert thread.is_alive()  # its one round is done, and it stays
+    (reply,) = trainer.bus.get(keys.cloud_model(), 1.0)
+    assert decode(payload_bytes(reply.payload), GlobalModel).version == 1
+    ca.stop.set()
+    thread.join(5.0)
+    assert not thread.is_alive() and not failures
