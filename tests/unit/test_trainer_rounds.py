@@ -192,10 +192,9 @@ def test_a_restart_from_the_persisted_position_resumes(tmp_path):
 
 
 # ------------------------------------------------------------------ any sequence of messages and events
+OFFSET = st.integers(-2, STEP + 2)  # a message's round, counted from the trainer's last round: near it, in step or not
 EVENTS = st.one_of(
-    st.tuples(st.just("push"), st.integers(-1, 12), st.sampled_from([RUN, OTHER]), st.integers(0, 12)),
-    st.tuples(st.just("lookup"), st.integers(0, 12), st.sampled_from([RUN, OTHER]), st.integers(0, 12)),
-    st.tuples(st.just("global"), st.integers(0, 12), st.sampled_from([RUN, OTHER]), st.integers(0, 13)),
+    st.tuples(st.sampled_from(["push", "lookup", "global"]), OFFSET, st.sampled_from([RUN, RUN, OTHER]), st.integers(0, 12)),
     st.tuples(st.just("alive"), st.booleans()),
     st.tuples(st.just("loop"), st.booleans()),  # the training loop looks: starts, adopts, finishes the round or not
 )
@@ -203,21 +202,22 @@ EVENTS = st.one_of(
 
 @settings(max_examples=300, deadline=None)
 @given(start=st.sampled_from([RunPosition(), RunPosition(RUN, 4, 5), RunPosition(OTHER, 0, 1)]),
-       events=st.lists(EVENTS, max_size=40))
+       events=st.lists(EVENTS, max_size=60))
 def test_within_a_run_the_last_round_never_goes_back_and_each_resend_is_of_the_last_round(start, events):
     core = RoundProtocol(STEP, start)
     resends_since_return = 0
     for e in events:
         before = core.position
         acts: tuple = ()
-        if e[0] in ("push", "lookup") and e[1] >= 0:
-            pushed = e[0] == "push"
-            taken_before = core.pending_round
-            acts = core.on_round(round_start(e[1], e[2], min(e[3], e[1])), ARRAYS, looked_up=not pushed)
-            if pushed and core.pending_round is not taken_before:  # a pushed round taken: of our run, in step
-                assert e[2] == before.run_id and before.last_round <= e[1]
-        elif e[0] == "global":
-            acts = core.on_global(global_model(e[1], e[2], min(e[3], e[1] + 1)), ARRAYS)
+        if e[0] in ("push", "lookup", "global"):
+            r, run, version = max(core.last_round + e[1], 0), e[2], e[3]
+            if e[0] == "global":
+                acts = core.on_global(global_model(r, run, min(version, r + 1)), ARRAYS)  # as validation lets through
+            else:
+                taken_before, newest = core.pending_round, core.newest_round()
+                acts = core.on_round(round_start(r, run, min(version, r)), ARRAYS, looked_up=e[0] == "lookup")
+                if e[0] == "push" and core.pending_round is not taken_before:  # a pushed round taken: ours, in step
+                    assert run == before.run_id and before.last_round <= r <= newest + STEP
         elif e[0] == "alive":
             acts = core.on_aggregator(e[1])
             if e[1] and acts:
@@ -235,5 +235,5 @@ def test_within_a_run_the_last_round_never_goes_back_and_each_resend_is_of_the_l
             if isinstance(a, Resend):
                 resends_since_return += 1
                 assert a.round == core.last_round and a.payload == f"update {a.round}".encode()
-        assert resends_since_return <= 1
+        assert resends_since_return <= 1  # once per return of the cloud
         assert core.round is None or core.round.run_id == core.run_id
