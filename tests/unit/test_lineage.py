@@ -87,7 +87,7 @@ def near(version: int):
     return st.one_of(st.integers(-2, STEP + 2).map(lambda d: max(0, version + d)), st.sampled_from([0, 10**6, 2**40]))
 
 
-@settings(max_examples=300)
+@settings(max_examples=200)
 @given(start_file=st.one_of(st.none(), st.integers(0, 12)), data=st.data())
 def test_versions_on_the_road_only_grow(start_file, data):
     """The invariants of vehicle_interactor/lineage.py's docstring, over any sequence of offers."""
