@@ -191,6 +191,64 @@ def test_a_restart_from_the_persisted_position_resumes(tmp_path):
     store.close()
 
 
+# ------------------------------------------------------------------ the adapter (edge_trainer/daemon.py)
+def test_the_daemon_loads_global_weights_the_same_way_whichever_message_brings_them(tmp_path):
+    """RoundStart r+1 and GlobalModel r carry the model aggregated in round r: either way the weights are
+    loaded, the vehicles told (an EdgeModel of that global version) and the position persisted."""
+    import numpy as np
+
+    from common.codec import decode, encode
+    from common.config import load_config
+    from common.messages import EdgeModel
+    from common.runtime import StopFlag
+    from edge_trainer.daemon import EdgeTrainer
+    from tests.unit.fakes import FakeSession
+
+    cfg = load_config(None, {"store.path": str(tmp_path / "store")})
+    session = FakeSession()
+    et = EdgeTrainer(cfg, session, "A", 300.0, StopFlag(install=False))
+    trainer_in_run(et, RUN, 1, global_version=2)
+
+    def adopted(seed: int, version: int) -> bool:
+        sent = decode(session.puts[-1][1], EdgeModel)
+        return (all(np.array_equal(et.learner.arrays()[k], v) for k, v in initial_arrays(seed).items())
+                and sent.global_version == version == et.rounds.global_version
+                and et.store.get_meta("global_version", None, lambda v: True) == version)
+
+    et.on_round(encode(round_start(2, global_version=2).model_copy(update={"weights": weights_to_wire(initial_arrays(5))})))
+    et.maybe_start_round()
+    assert adopted(5, 2)
+    et.rounds.round_finished(et.rounds.round, b"update 2")  # what finish_round reports once it has sent the update
+    et.on_global(encode(global_model(2, version=3).model_copy(update={"weights": weights_to_wire(initial_arrays(6))})))
+    et.maybe_adopt_global()
+    assert adopted(6, 3) and et.rejects.snapshot() == {}
+    et.persist()
+    et.store.close()
+    again = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
+    assert again.rounds.position == RunPosition(RUN, 2, 3)  # a restart resumes where it stood
+    again.store.close()
+
+
+def test_a_store_written_before_the_renames_resumes(tmp_path):
+    """The meta keys of a store from before rounds.py: run_id, last_round, global_version, train_steps,
+    and covered_sim_time (now trained_sim_time)."""
+    from common.config import load_config
+    from common.runtime import StopFlag
+    from edge_trainer.daemon import EdgeTrainer
+    from tests.unit.fakes import FakeSession
+
+    cfg = load_config(None, {"store.path": str(tmp_path / "store")})
+    old = ExperienceStore(tmp_path / "store" / "A.sqlite", 10)
+    old.set_meta_many({"run_id": RUN, "last_round": 6, "global_version": 7, "train_steps": 420, "covered_sim_time": 21.0})
+    old.close()
+    et = EdgeTrainer(cfg, FakeSession(), "A", 300.0, StopFlag(install=False))
+    assert et.rounds.position == RunPosition(RUN, 6, 7) and (et.learner.steps_taken, et.trained_sim_time) == (420, 21.0)
+    et.trained_sim_time = 22.0
+    et.persist()
+    assert et.store.get_meta("trained_sim_time", None, lambda v: True) == 22.0
+    et.store.close()
+
+
 # ------------------------------------------------------------------ any sequence of messages and events
 OFFSET = st.integers(-2, STEP + 2)  # a message's round, counted from the trainer's last round: near it, in step or not
 EVENTS = st.one_of(
