@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import typer
 
 from common.runtime import ConfigOpt, ConnectOpt, LogJsonOpt, LogLevelOpt, SetOpt, daemon_config, event, fail, setup_logging
+from common.stats import DaemonStats, UpSummary, VehicleStats, parse_stats
 from deploy.launcher import DEFAULT_INTERSECTIONS, DEFAULT_MAX_RESTARTS
 
 log = logging.getLogger("ducf.deploy")
@@ -91,36 +92,35 @@ def up(
 
 
 def print_summary(summary: dict, out: Path) -> None:
+    """The tables of a `ducf up` summary (summary.json's content; a summary of another version prints what it shares)."""
     from rich.console import Console
     from rich.table import Table
 
     from deploy.launcher import describe_exit
 
+    s = UpSummary.model_validate(summary)
     console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 150)
-    rounds = summary.get("rounds_completed", len(summary["rounds"]))
-    t = Table(title=f"ducf up: {rounds} rounds, {summary['strategy']}, p={summary['discard_factor']}, {summary['wall_s']} s")
+    rounds = s.rounds_completed if "rounds_completed" in s.model_fields_set else len(s.rounds)
+    t = Table(title=f"ducf up: {rounds} rounds, {s.strategy}, p={s.discard_factor}, {s.wall_s} s")
     for col in ("intersection", "density", "generated", "uploaded", "saving", "stored", "loss first→last", "collided", "v_mean", "disc/step",
                 "model-driven", "take-overs"):
         t.add_column(col, justify="right")
-    for x, s in summary["intersections"].items():
-        losses = s["train_loss"]
-        last = s["driving"][-1] if s["driving"] else {}
-        shield = s.get("shield") or {}
-        driven = shield.get("model_driven_steps", 0)
-        t.add_row(x, f"{s['density']:g}", str(s["generated"]), str(s["uploaded"]), f"{s['communication_saving']:.2%}", str(s["stored"]),
-                  f"{losses[0][1]:.4f}→{losses[-1][1]:.4f}" if losses else "-", str(sum(r["collided"] for r in s["driving"])),
-                  f"{last.get('mean_velocity', 0):.2f}", f"{last.get('discomfort_per_step', 0):.2f}",
-                  f"{driven / shield['vehicle_steps']:.0%}" if shield.get("vehicle_steps") else "-",
-                  f"{shield.get('take_overs', 0) / driven:.1%}" if driven else "-")
+    for x, i in s.intersections.items():
+        losses, last, shield = i.train_loss, (i.driving[-1] if i.driving else None), i.shield
+        driven = shield.model_driven_steps
+        t.add_row(x, f"{i.density:g}", str(i.generated), str(i.uploaded), f"{i.communication_saving:.2%}", str(i.stored),
+                  f"{losses[0][1]:.4f}→{losses[-1][1]:.4f}" if losses else "-", str(sum(r.collided for r in i.driving)),
+                  f"{last.mean_velocity if last else 0:.2f}", f"{last.discomfort_per_step if last else 0:.2f}",
+                  f"{driven / shield.vehicle_steps:.0%}" if shield.vehicle_steps else "-",
+                  f"{shield.take_overs / driven:.1%}" if driven else "-")
     console.print(t)
-    tiers = Table(title="tiers" + (f" (gave up: {summary['gave_up']})" if summary.get("gave_up") else ""))
+    tiers = Table(title="tiers" + (f" (gave up: {s.gave_up})" if s.gave_up else ""))
     for col in ("tier", "restarts", "exits before", "final", "stats lost"):
         tiers.add_column(col, justify="right")
-    for name, r in summary.get("tiers", {}).items():
-        tiers.add_row(name, str(r["restarts"]), ", ".join(describe_exit(c) for c in r["exits"]) or "-", describe_exit(r["final"]),
-                      str(r["stats_missing"]))
+    for name, r in s.tiers.items():
+        tiers.add_row(name, str(r.restarts), ", ".join(describe_exit(c) for c in r.exits) or "-", describe_exit(r.final), str(r.stats_missing))
     console.print(tiers)
-    refused = [(source, label, n) for source, counts in summary.get("refusals", {}).items() for label, n in counts.items() if n]
+    refused = [(source, label, n) for source, counts in s.refusals.items() for label, n in counts.items() if n]
     if refused:
         refusals = Table(title="refusals (messages dropped as invalid or out of bounds)")
         for col in ("tier", "kind:reason", "count"):
@@ -128,43 +128,43 @@ def print_summary(summary: dict, out: Path) -> None:
         for row in refused:
             refusals.add_row(row[0], row[1], str(row[2]))
         console.print(refusals)
-    links = Table(title="traffic per link (seen by the router" + ("s" if summary.get("topology") == "edge-cloud" else "") + ")")
+    links = Table(title="traffic per link (seen by the router" + ("s" if s.topology == "edge-cloud" else "") + ")")
     for col in ("link", "messages", "bytes"):
         links.add_column(col, justify="right")
-    for link, v in summary["links"].items():
-        links.add_row(link, str(v["messages"]), str(v["bytes"]))
+    for link, v in s.links.items():
+        links.add_row(link, str(v.messages), str(v.bytes))
     console.print(links)
-    if summary.get("topology") == "edge-cloud":
-        print_edge_cloud(console, summary)
-    if "evaluation" in summary:
+    if s.topology == "edge-cloud":
+        print_edge_cloud(console, s)
+    if s.evaluation:
         ev = Table(title="final global model, evaluated")
         for col in ("density", "mode", "vehicles", "collided", "v_mean", "disc/step", "disc_sum"):
             ev.add_column(col, justify="right")
-        for r in summary["evaluation"]:
+        for r in s.evaluation:
             ev.add_row(f"{r['density']:g}", r["mode"], str(r["vehicles"]), str(r["collided"]), f"{r['mean_velocity']:.2f}",
                        f"{r['discomfort_per_step']:.2f}", f"{r['discomfort_sum']:.1f}")
         console.print(ev)
     console.print(f"summary: {out / 'summary.json'}")
 
 
-def print_edge_cloud(console, summary: dict) -> None:
+def print_edge_cloud(console, summary: UpSummary) -> None:
     """The edge-cloud tables: what each router's watcher saw per link, and each site↔cloud TCP link's bytes."""
     from rich.table import Table
 
     routers = Table(title="traffic per router and link (each router's watcher: a site's own keys, the cloud's ducf/cloud/**)")
     for col in ("router", "link", "messages", "bytes"):
         routers.add_column(col, justify="right")
-    for name, r in summary.get("routers", {}).items():
-        for link, v in r["links"].items():
-            routers.add_row(name, link, str(v["messages"]), str(v["bytes"]))
+    for name, r in summary.routers.items():
+        for link, v in r.links.items():
+            routers.add_row(name, link, str(v.messages), str(v.bytes))
     console.print(routers)
     sites = Table(title="site <-> cloud links (bytes on each site router's TCP connection to the cloud router)")
     for col in ("site", "site->cloud", "cloud->site", "VI->ET at the edge", "ET->CA at the cloud", "site->cloud / VI->ET"):
         sites.add_column(col, justify="right")
-    for x, e in summary.get("edge_cloud", {}).items():
-        share = e["site_to_cloud_per_experience_byte"]
-        sites.add_row(x, str(e["site_to_cloud_bytes"]), str(e["cloud_to_site_bytes"]), str(e["experience_bytes_at_edge"]),
-                      str(e["update_bytes_at_cloud"]), "-" if share is None else f"{share:.2%}")
+    for x, e in summary.edge_cloud.items():
+        share = e.site_to_cloud_per_experience_byte
+        sites.add_row(x, str(e.site_to_cloud_bytes), str(e.cloud_to_site_bytes), str(e.experience_bytes_at_edge),
+                      str(e.update_bytes_at_cloud), "-" if share is None else f"{share:.2%}")
     console.print(sites)
 
 
@@ -257,8 +257,9 @@ def router(
         event(log, "router_stopped", signal=stop.signal)
 
 
-def _node_stats(session, role: str, node: str, timeout_s: float) -> dict | None:
-    """A live daemon's counters from its stats queryable; None if it did not answer (or answered nonsense)."""
+def _node_stats(session, role: str, node: str, timeout_s: float) -> DaemonStats | None:
+    """A live daemon's counters from its stats queryable; None if it did not answer (or answered what fits no
+    stats model)."""
     from common import keys
     from common.zenoh_session import get_latest
 
@@ -269,25 +270,17 @@ def _node_stats(session, role: str, node: str, timeout_s: float) -> dict | None:
     if payload is None or len(payload) > 1 << 20:
         return None
     try:
-        stats = json.loads(payload)
-        return stats if isinstance(stats, dict) else None
+        return parse_stats(json.loads(payload))
     except ValueError:
         return None
 
 
-def _refusals(stats: dict | None) -> dict[str, int] | None:
-    """``kind:reason`` → count from a daemon's stats; None if there are none to read."""
-    try:
-        return {str(k): int(v) for k, v in stats.get("rejected", {}).items()}
-    except (AttributeError, TypeError, ValueError):
-        return None
-
-
-def _driving(stats: dict | None) -> dict:
+def _driving(stats: DaemonStats | None) -> dict:
     """Which model a vehicle drives (or a trainer holds): global version, source and mode, where reported."""
-    if not isinstance(stats, dict):
+    if stats is None:
         return {}
-    return {k: stats[k] for k in ("global_version", "model_source", "mode") if isinstance(stats.get(k), (int, str))}
+    reported = stats.model_dump(include={"global_version", "model_source", "mode"}, exclude_unset=True)
+    return {k: v for k, v in reported.items() if isinstance(v, (int, str))}
 
 
 def status(
@@ -334,10 +327,10 @@ def status(
                 except ValueError:
                     pass
             stats = _node_stats(session, role, node, min(timeout, 1.0))
-            if role == keys.ROLE_VI and isinstance(stats, dict) and isinstance(stats.get("model_version"), int):
-                row["model_version"] = stats["model_version"]
+            if isinstance(stats, VehicleStats) and "model_version" in stats.model_fields_set:
+                row["model_version"] = stats.model_version
             row.update(_driving(stats))
-            row["refused"] = _refusals(stats)
+            row["refused"] = None if stats is None else stats.rejected
             rows.append(row)
     if as_json:
         typer.echo(json.dumps(rows))

@@ -27,15 +27,19 @@ import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 from common.messages import GlobalModel
 from common.runtime import event
 from common.signing import AGGREGATOR, PUBLIC_FILE, init_key_set, trainer_identity
+from common.stats import (AggregatorStats, DaemonStats, DrivingRound, IntersectionSummary, RoundRecord, TierReport, TrainerStats,
+                          UpSummary, VehicleStats, parse_stats)
 from common.validation import Bounds
 from deploy.topology import CLOUD, EDGE_CLOUD, SINGLE, edge_cloud_report, open_network, plan
 from deploy.watcher import TrafficWatcher
 
 log = logging.getLogger("ducf.up")
+S = TypeVar("S", bound=DaemonStats)
 DEFAULT_INTERSECTIONS = (("A", 300.0), ("B", 900.0), ("C", 1500.0), ("D", 2100.0))
 DEFAULT_MAX_RESTARTS = 5  # per tier; 0: the first death stops the run
 BACKOFF_BASE_S, BACKOFF_CAP_S = 0.5, 8.0  # restart delays 0.5, 1, 2, 4, 8, 8 … s
@@ -167,16 +171,12 @@ class Processes:
         """What each process of `name` wrote, oldest first; None for one that wrote nothing (killed)."""
         return [*self.tiers[name].earlier_stats, self.read_stats(name) or None]
 
-    def tier_report(self, name: str, final: int | None) -> dict:
+    def tier_report(self, name: str, final: int | None, peak_rss_mb: float | None = None) -> TierReport:
         """Restarts and exit codes of one tier (negative: killed by that signal), for the summary."""
         tier = self.tiers[name]
         stats = self.incarnations(name)
-        return {"restarts": tier.restarts, "exits": list(tier.exits), "final": final,
-                "stats_missing": sum(s is None for s in stats)}
-
-
-SUMMED = ("generated", "uploaded", "discarded", "bytes_sent", "received", "bytes_received", "forfeited_steps")
-JOINED = ("updates", "episodes", "rounds")
+        return TierReport(restarts=tier.restarts, exits=list(tier.exits), final=final, stats_missing=sum(s is None for s in stats),
+                          peak_rss_mb=peak_rss_mb)
 
 
 def sum_counts(dicts) -> dict[str, int]:
@@ -187,37 +187,51 @@ def sum_counts(dicts) -> dict[str, int]:
     return dict(sorted(total.items()))
 
 
-def merge_incarnations(stats: list[dict | None]) -> dict:
-    """One tier's stats over its processes: counters summed, lists joined, refusals summed, everything else
-    from the last process that wrote stats (a killed one writes none: its counters are lost)."""
-    written = [s for s in stats if s]
-    merged = dict(written[-1]) if written else {}
-    for key in SUMMED:
-        if any(key in s for s in written):
-            merged[key] = sum(s.get(key, 0) for s in written)
-    for key in JOINED:
-        if any(key in s for s in written):
-            merged[key] = [item for s in written for item in s.get(key, [])]
-    merged["rejected"] = sum_counts(s.get("rejected") for s in written)
-    peaks = [s["peak_rss_mb"] for s in written if isinstance(s.get("peak_rss_mb"), (int, float))]
-    if peaks:
-        merged["peak_rss_mb"] = max(peaks)  # of any one process
-    return merged
+def parsed_stats(stats: dict | None) -> DaemonStats | None:
+    """A stats file's content as its role's model; None for none, or for one that fits no model (logged)."""
+    if not stats:
+        return None
+    try:
+        return parse_stats(stats)
+    except ValueError as exc:
+        event(log, "stats_unreadable", logging.WARNING, role=stats.get("role"), error=str(exc)[:300])
+        return None
 
 
-def by_round(records: list[dict]) -> list[dict]:
+def merge_incarnations(stats: list[dict | None]) -> DaemonStats | None:
+    """One tier's stats over its processes: its role's per-process counters summed, its record lists joined,
+    refusals summed, everything else from the last process that wrote stats (a killed one writes none: its
+    counters are lost); None when none did."""
+    written = [s for s in map(parsed_stats, stats) if s is not None]
+    if not written:
+        return None
+    last = written[-1]
+    merged = {key: sum(getattr(s, key, 0) for s in written) for key in last.per_process_counters}
+    merged |= {key: [item for s in written for item in getattr(s, key, [])] for key in last.record_lists}
+    merged["rejected"] = sum_counts(s.rejected for s in written)
+    peaks = [s.peak_rss_mb for s in written if s.peak_rss_mb is not None]
+    merged["peak_rss_mb"] = max(peaks) if peaks else None  # of any one process
+    return last.model_copy(update=merged)
+
+
+def of_role(stats: DaemonStats | None, model: type[S]) -> S:
+    """`stats` when they are `model`'s (the role the tier was started as), else that role's empty stats."""
+    return stats if isinstance(stats, model) else model()
+
+
+def by_round(records: list[RoundRecord]) -> list[RoundRecord]:
     """One record per distinct round (the last one given wins), by round."""
-    return [r for _, r in sorted({r["round"]: r for r in records}.items())]
+    return [r for _, r in sorted({r.round: r for r in records}.items())]
 
 
-def completed_rounds(records: list[dict], last_checkpointed: int | None) -> list[dict]:
+def completed_rounds(records: list[RoundRecord], last_checkpointed: int | None) -> list[RoundRecord]:
     """The aggregator's round records, one per distinct round, with a stub {round, seen_by: "checkpoint"} for
     each round up to its newest checkpoint whose record was lost with a killed aggregator. Rounds complete
     in order, so a checkpoint of round r says every round up to r was aggregated. Nothing here comes from
     the wire: any client can publish a GlobalModel, only the aggregator writes its checkpoints."""
-    known = {r["round"] for r in records}
+    known = {r.round for r in records}
     last = -1 if last_checkpointed is None else last_checkpointed
-    stubs = [{"round": r, "seen_by": "checkpoint"} for r in range(last + 1) if r not in known]
+    stubs = [RoundRecord(round=r, seen_by="checkpoint") for r in range(last + 1) if r not in known]
     return by_round([*stubs, *records])
 
 
@@ -235,7 +249,8 @@ def final_global_model(checkpoint_dir: Path, cfg) -> GlobalModel | None:
                        strategy=ckpt.strategy, state_features=cfg.state.features)
 
 
-def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: list, ca_rounds: list[dict] = ()) -> dict:
+def intersection_summary(x: str, density: float, vi: VehicleStats, et: TrainerStats, episodes: list,
+                         ca_rounds: list[RoundRecord] = ()) -> IntersectionSummary:
     """Per intersection: driving metrics per round, training loss per round, experience counters.
 
     The loss of a round is the trainer's last update for it, else the one the aggregator recorded
@@ -248,33 +263,32 @@ def intersection_summary(x: str, density: float, vi: dict, et: dict, episodes: l
     for r in sorted(per_round):
         ms = per_round[r]
         n = sum(m.vehicles for m in ms)
-        rounds.append({
-            "round": r,
-            "episodes": len(ms),
-            "vehicles": n,
-            "collided": sum(m.collided for m in ms),
-            "mean_velocity": sum(m.mean_velocity for m in ms) / len(ms),
-            "discomfort_per_step": sum(m.discomfort_per_step for m in ms) / len(ms),
-            "discomfort_sum": sum(m.discomfort_sum for m in ms) / len(ms),
-        })
-    generated, uploaded = vi.get("generated", 0), vi.get("uploaded", 0)
-    losses = {r["round"]: r["train_loss"][x] for r in ca_rounds if x in r.get("train_loss", {})}
-    losses.update({u["round"]: u["train_loss"] for u in et.get("updates", [])})
-    return {
-        "density": density,
-        "driving": rounds,
-        "train_loss": sorted(losses.items()),
-        "generated": generated,
-        "uploaded": uploaded,
-        "discarded": vi.get("discarded", 0),
-        "communication_saving": (generated - uploaded) / generated if generated else 0.0,
-        "received_by_trainer": et.get("received", 0),
-        "stored": et.get("stored", 0),
-        "train_steps": et.get("train_steps", 0),
-        "bytes_sent_by_vehicles": vi.get("bytes_sent", 0),
-        "global_version": vi.get("global_version", 0),  # the global model the vehicles drove last
-        "shield": vi.get("shield", {}),  # mode dagger: model-driven vehicle steps, all vehicle steps, take-overs
-    }
+        rounds.append(DrivingRound(
+            round=r,
+            episodes=len(ms),
+            vehicles=n,
+            collided=sum(m.collided for m in ms),
+            mean_velocity=sum(m.mean_velocity for m in ms) / len(ms),
+            discomfort_per_step=sum(m.discomfort_per_step for m in ms) / len(ms),
+            discomfort_sum=sum(m.discomfort_sum for m in ms) / len(ms),
+        ))
+    losses = {r.round: r.train_loss[x] for r in ca_rounds if x in r.train_loss}
+    losses.update({u.round: u.train_loss for u in et.updates})
+    return IntersectionSummary(
+        density=density,
+        driving=rounds,
+        train_loss=sorted(losses.items()),
+        generated=vi.generated,
+        uploaded=vi.uploaded,
+        discarded=vi.discarded,
+        communication_saving=(vi.generated - vi.uploaded) / vi.generated if vi.generated else 0.0,
+        received_by_trainer=et.received,
+        stored=et.stored,
+        train_steps=et.train_steps,
+        bytes_sent_by_vehicles=vi.bytes_sent,
+        global_version=vi.global_version,
+        shield=vi.shield,
+    )
 
 
 def run_key_set(directory: Path, intersections: list[str]) -> tuple[dict[str, Path], Path]:
@@ -364,46 +378,47 @@ def run_up(
     wall = time.monotonic() - started
     stats = {name: merge_incarnations(procs.incarnations(name)) for name in procs.tiers}
     final = final_global_model(out / "aggregator", cfg)
-    rounds = completed_rounds(by_round(stats["aggregator"].get("rounds", [])), None if final is None else final.round)
-    refusals = {name: s["rejected"] for name, s in stats.items()}
+    aggregator = of_role(stats["aggregator"], AggregatorStats)
+    rounds = completed_rounds(by_round(aggregator.rounds), None if final is None else final.round)
+    refusals = {name: s.rejected if s is not None else {} for name, s in stats.items()}
     refusals["watcher"] = watcher.refusals()
     router_links = watcher.router_links()
-    summary = {
-        "endpoint": endpoint,
-        "wall_s": round(wall, 2),
-        "exit_codes": codes,
-        "rounds_completed": len(rounds),
-        "rounds": rounds,
-        "tiers": {name: {**procs.tier_report(name, codes.get(name)), "peak_rss_mb": stats[name].get("peak_rss_mb")}
-                  for name in procs.tiers},
-        "gave_up": gave_up,
-        "refusals": refusals,
-        "strategy": cfg.federation.strategy,
-        "discard_factor": cfg.learning.discard_factor,
-        "topology": network.topology,
-        "links": watcher.links(),
-        "routers": {r.name: {"endpoint": r.endpoint, "watch": r.watch, "links": router_links.get(r.name, {})}
-                    for r in network.routers},
-        "by_kind": {k: {"messages": v[0], "bytes": v[1]} for k, v in sorted(watcher.by_kind.items())},
-        "global_model_messages": watcher.global_model_messages,
-        "intersections": {
-            x: intersection_summary(x, d, stats.get(f"vehicle-{x}", {}), stats.get(f"trainer-{x}", {}), watcher.episodes, rounds)
+    summary = UpSummary(
+        endpoint=endpoint,
+        wall_s=round(wall, 2),
+        exit_codes=codes,
+        rounds_completed=len(rounds),
+        rounds=rounds,
+        tiers={name: procs.tier_report(name, codes.get(name), s.peak_rss_mb if s is not None else None) for name, s in stats.items()},
+        gave_up=gave_up,
+        refusals=refusals,
+        strategy=cfg.federation.strategy,
+        discard_factor=cfg.learning.discard_factor,
+        topology=network.topology,
+        links=watcher.links(),
+        routers={r.name: {"endpoint": r.endpoint, "watch": r.watch, "links": router_links.get(r.name, {})} for r in network.routers},
+        by_kind={k: {"messages": v[0], "bytes": v[1]} for k, v in sorted(watcher.by_kind.items())},
+        global_model_messages=watcher.global_model_messages,
+        intersections={
+            x: intersection_summary(x, d, of_role(stats.get(f"vehicle-{x}"), VehicleStats), of_role(stats.get(f"trainer-{x}"), TrainerStats),
+                                    watcher.episodes, rounds)
             for x, d in intersections
         },
-    }
+    )
     if network.topology == EDGE_CLOUD:
-        summary["edge_cloud"] = edge_cloud_report(network, net, router_links, watcher.bytes_by_intersection(CLOUD, "ET->CA"))
+        summary.edge_cloud = edge_cloud_report(network, net, router_links, watcher.bytes_by_intersection(CLOUD, "ET->CA"))
     if final is not None:
-        summary["global_model"] = str(write_model_file(out / "global_model.ducf", final))
+        summary.global_model = str(write_model_file(out / "global_model.ducf", final))
         if evaluate_seconds > 0:
             from vehicle_interactor import evaluate
 
             densities = evaluate_densities or [d for _, d in intersections]
-            summary["evaluation"] = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    event(log, "up_done", wall_s=summary["wall_s"], rounds=len(rounds), restarts=sum(t["restarts"] for t in summary["tiers"].values()),
+            summary.evaluation = evaluate(cfg, final.weights, densities, evaluate_seconds, evaluate_seeds)
+    written = summary.to_json()
+    (out / "summary.json").write_text(json.dumps(written, indent=1))
+    event(log, "up_done", wall_s=summary.wall_s, rounds=len(rounds), restarts=sum(t.restarts for t in summary.tiers.values()),
           gave_up=gave_up, summary=str(out / "summary.json"))
-    return summary
+    return written
 
 
 def start_dashboard(out: Path, endpoint: str, port: int, sets: list[str], config: Path | None,

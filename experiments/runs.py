@@ -10,7 +10,6 @@ model in `model` and `model+rule` modes at every evaluation density.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import shutil
@@ -22,6 +21,7 @@ from importlib import metadata
 from pathlib import Path
 
 from common.runtime import event
+from common.stats import VehicleStats
 from experiments.profile import Profile, seed_sets
 from experiments.stats import mean_ci
 
@@ -194,7 +194,7 @@ def vehicle_episodes(run_dir: Path, intersections: Iterable[str]) -> dict[str, l
     out = {}
     for x in intersections:
         try:
-            out[x] = json.loads((run_dir / "stats" / f"vehicle-{x}.json").read_text()).get("episodes", [])
+            out[x] = VehicleStats.model_validate_json((run_dir / "stats" / f"vehicle-{x}.json").read_bytes()).episodes
         except (OSError, ValueError):
             out[x] = []
     return out

@@ -39,6 +39,7 @@ from common.bus import Bus, Message, payload_bytes
 from common.codec import RejectCounter
 from common.config import DUCFConfig
 from common.messages import EXPERIENCE_RECORD, SNAPSHOT_DRIVERS, Clock, EdgeMetrics, GlobalModel, LocalUpdate, RoundStart, Snapshot, Threshold
+from common.stats import parse_stats
 from common.validation import Bounds, clock_problem, edge_metrics_problem, snapshot_problem, threshold_problem
 from common.wire_limits import limits_from_config
 from deploy.watcher import classify
@@ -100,9 +101,8 @@ class Feed:
             try:
                 role, node = reply.key.split("/")[2:4]
                 keys.check_id(role), keys.check_id(node)
-                stats = json.loads(payload_bytes(reply.payload))
-                refused = {str(k)[:80]: int(v) for k, v in stats.get("rejected", {}).items()}
-            except (ValueError, AttributeError, TypeError):
+                refused = {k[:80]: n for k, n in parse_stats(json.loads(payload_bytes(reply.payload))).rejected.items()}
+            except ValueError:  # not JSON, or not a daemon's stats
                 self.rejects.refuse("stats", "bad_reply")
                 continue
             if len(found) < self.max_nodes:

@@ -15,6 +15,7 @@ import pytest
 from common.codec import encode, weights_to_wire
 from common.messages import EdgeMetrics, GlobalModel, LocalUpdate, RoundStart
 from common.policy import expected_shapes
+from common.stats import RoundRecord, TierReport, TrainerStats, VehicleStats
 from deploy.launcher import (
     Processes,
     Tier,
@@ -92,9 +93,9 @@ def test_supervise_restarts_a_dying_tier_with_the_same_argv_and_keeps_each_runs_
     procs = Processes(tmp_path, "tcp/127.0.0.1:1", [], None, on_start=lambda name, pid: started.append(name))
     # run 1 writes stats and exits 3, run 2 is killed by a signal without stats, run 3 stays up
     fake_tier(procs, "trainer-A", RUN
-              + "if n == 1: json.dump({'received': 5, 'rejected': {'experience:schema': 2}}, open(p, 'w')); sys.exit(3)\n"
+              + "if n == 1: json.dump({'role': 'trainer', 'received': 5, 'rejected': {'experience:schema': 2}}, open(p, 'w')); sys.exit(3)\n"
               + "if n == 2: os.kill(os.getpid(), 9)\n"
-              + "json.dump({'received': 7, 'rejected': {'experience:schema': 1}}, open(p, 'w')); time.sleep(30)")
+              + "json.dump({'role': 'trainer', 'received': 7, 'rejected': {'experience:schema': 1}}, open(p, 'w')); time.sleep(30)")
     fake_tier(procs, "vehicle-A", RUN + "sys.exit(0)")  # finite episodes: done, never restarted
     fake_tier(procs, "aggregator", RUN + "time.sleep(2.5)")
     argv = list(procs.tiers["trainer-A"].argv)
@@ -110,9 +111,9 @@ def test_supervise_restarts_a_dying_tier_with_the_same_argv_and_keeps_each_runs_
     assert runs[0]["received"] == 5 and runs[1] is None and runs[2]["received"] == 7
     assert (tmp_path / "stats" / "trainer-A.0.json").exists()  # the first run's file is kept beside
     merged = merge_incarnations(runs)
-    assert merged["received"] == 12 and merged["rejected"] == {"experience:schema": 3}
+    assert isinstance(merged, TrainerStats) and merged.received == 12 and merged.rejected == {"experience:schema": 3}
     report = procs.tier_report("trainer-A", final=0)
-    assert report == {"restarts": 2, "exits": [3, -9], "final": 0, "stats_missing": 1}
+    assert report == TierReport(restarts=2, exits=[3, -9], final=0, stats_missing=1)
 
 
 def test_supervise_gives_up_after_max_restarts_and_stops_the_aggregator(tmp_path, caplog):
@@ -154,23 +155,45 @@ def test_global_models_count_distinct_rounds_and_the_newest_per_round_wins():
     assert w.global_models[1].weights == weights(4.0) and w.global_models[-1].round == 2
 
 
+def dumped(records: list[RoundRecord]) -> list[dict]:
+    return [r.model_dump(exclude_unset=True) for r in records]
+
+
 def test_completed_rounds_are_distinct_with_stubs_for_records_lost_with_a_killed_aggregator():
-    records = by_round([{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "old"}, {"round": 2, "version": 3, "x": "new"}])
-    assert records == [{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "new"}]
+    given = [{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "old"}, {"round": 2, "version": 3, "x": "new"}]
+    records = by_round([RoundRecord.model_validate(r) for r in given])
+    assert dumped(records) == [{"round": 0, "version": 1}, {"round": 2, "version": 3, "x": "new"}]
     # the newest checkpoint says round 2 was aggregated: round 1's record was lost with a killed aggregator
-    assert completed_rounds(records, 2) == [
+    assert dumped(completed_rounds(records, 2)) == [
         {"round": 0, "version": 1}, {"round": 1, "seen_by": "checkpoint"}, {"round": 2, "version": 3, "x": "new"}]
     assert completed_rounds(records, None) == records
-    assert completed_rounds([], 1) == [{"round": 0, "seen_by": "checkpoint"}, {"round": 1, "seen_by": "checkpoint"}]
+    assert dumped(completed_rounds([], 1)) == [{"round": 0, "seen_by": "checkpoint"}, {"round": 1, "seen_by": "checkpoint"}]
+
+
+def update_record(r: int) -> dict:
+    return {"round": r, "train_loss": 0.1, "samples": 5, "steps": 60, "train_steps_total": 60 * (r + 1), "bytes": 900}
 
 
 def test_merged_stats_sum_counters_join_lists_and_survive_missing_files():
-    assert merge_incarnations([None, None]) == {"rejected": {}}
-    a = {"generated": 10, "uploaded": 8, "stored": 8, "updates": [{"round": 0}], "rejected": {"clock:schema": 1}}
-    b = {"generated": 5, "uploaded": 5, "stored": 13, "updates": [{"round": 1}], "rejected": {"clock:schema": 2, "x:y": 1}}
+    assert merge_incarnations([None, None]) is None
+    a = {"role": "trainer", "received": 10, "stored": 8, "train_steps": 60, "updates": [update_record(0)], "rejected": {"clock:schema": 1},
+         "peak_rss_mb": 300.0}
+    b = {"role": "trainer", "received": 5, "stored": 13, "train_steps": 120, "updates": [update_record(1)],
+         "rejected": {"clock:schema": 2, "x:y": 1}, "peak_rss_mb": 200.0}
     m = merge_incarnations([a, None, b])
-    assert (m["generated"], m["uploaded"], m["stored"]) == (15, 13, 13)  # the store is one: its size is the last one
-    assert m["updates"] == [{"round": 0}, {"round": 1}] and m["rejected"] == {"clock:schema": 3, "x:y": 1}
+    assert (m.received, m.stored, m.train_steps) == (15, 13, 120)  # the store and its step count are one: the last process's
+    assert [u.round for u in m.updates] == [0, 1] and m.rejected == {"clock:schema": 3, "x:y": 1} and m.peak_rss_mb == 300.0
+    vehicle = merge_incarnations([{"role": "vehicle", "generated": 10, "uploaded": 8, "discarded": 2, "episodes": [{"episode": 0}]},
+                                  {"role": "vehicle", "generated": 5, "uploaded": 5, "discarded": 0, "episodes": [{"episode": 0}]}])
+    assert isinstance(vehicle, VehicleStats) and (vehicle.generated, vehicle.uploaded, vehicle.discarded) == (15, 13, 2)
+    assert len(vehicle.episodes) == 2
+
+
+def test_a_stats_file_that_fits_no_model_counts_as_missing(caplog):
+    good = {"role": "trainer", "received": 4}
+    with caplog.at_level("WARNING", logger="ducf.up"):
+        m = merge_incarnations([good, {"role": "trainer", "received": "many"}])
+    assert m.received == 4 and [r.getMessage() for r in caplog.records] == ["stats_unreadable"]
 
 
 # ---------------------------------------------------------------- the watcher's bounds
