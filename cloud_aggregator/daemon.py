@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from common import keys, metrics
-from common.bus import Bus, Message
+from common.bus import Bus, Handle, Message
 from common.codec import RejectCounter
 from common.config import DUCFConfig
 from common.policy import expected_shapes
@@ -96,15 +96,19 @@ class CloudAggregator:
             return self.core.answer_round()
 
     # ------------------------------------------------------------------ the loop
-    def run(self) -> None:
+    def declare(self) -> list[Handle]:
+        """Everything the aggregator declares on its bus, its liveliness token last (undeclare in reverse)."""
         s = self.bus
-        handles = [
+        return [
             s.subscribe(keys.cloud_update_all(), self.on_update),
             s.watch(keys.alive_role(keys.ROLE_ET), self.on_alive),
             s.serve(keys.cloud_model(), self.answer_model),
             s.serve(keys.CLOUD_ROUND, self.answer_round),
+            s.declare_token(keys.alive(keys.ROLE_CA, "cloud")),
         ]
-        token = s.declare_token(keys.alive(keys.ROLE_CA, "cloud"))
+
+    def run(self) -> None:
+        handles = self.declare()
         try:
             with self._lock:
                 actions = self.core.startup()
@@ -120,8 +124,7 @@ class CloudAggregator:
                 while not self.stop.wait(LINGER_POLL_S):
                     pass
         finally:
-            token.undeclare()
-            for h in handles:
+            for h in reversed(handles):
                 h.undeclare()
 
     def carry_out(self, actions: list[Action]) -> None:

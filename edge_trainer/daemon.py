@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from common import keys, metrics
-from common.bus import Bus, Message, get_latest, payload_bytes
+from common.bus import Bus, Handle, Message, get_latest, payload_bytes
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire
 from common.config import STRATEGY_NAMES, DUCFConfig
 from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
@@ -226,9 +226,10 @@ class EdgeTrainer:
                           last_round=last_round, in_round=in_round)
 
     # ------------------------------------------------------------------ the loop
-    def run(self) -> None:
+    def declare(self) -> list[Handle]:
+        """Everything the trainer declares on its bus, its liveliness token last (undeclare in reverse)."""
         s, x = self.bus, self.intersection
-        handles = [
+        return [
             s.subscribe(keys.experience_all(x), self.on_experience),
             s.subscribe(keys.experience_batch(x), self.on_experience_batch),
             s.subscribe(keys.edge_clock(x), self.on_clock),
@@ -237,8 +238,12 @@ class EdgeTrainer:
             s.serve(keys.edge_model(x), lambda _params: self._model_payload),
             s.serve(keys.edge_threshold(x), lambda _params: self._threshold_payload),
             s.watch(keys.alive_role(keys.ROLE_CA), self.on_aggregator_alive),
+            s.declare_token(keys.alive(keys.ROLE_ET, x)),
         ]
-        token = s.declare_token(keys.alive(keys.ROLE_ET, x))
+
+    def run(self) -> None:
+        s, x = self.bus, self.intersection
+        handles = self.declare()
         event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
               train_steps=self.learner.steps_taken, last_round=self.rounds.last_round)
         self.look_up_run(timeout_s=2.0)
@@ -267,8 +272,7 @@ class EdgeTrainer:
             self.drain_inbox()
             self.persist()
             self.stored_at_exit = len(self.store)
-            token.undeclare()
-            for h in handles:
+            for h in reversed(handles):
                 h.undeclare()
             self.store.close()
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common import keys
-from common.bus import Bus, get_latest
+from common.bus import Bus, Handle, get_latest
 from common.codec import RejectCounter, encode
 from common.config import DUCFConfig
 from common.messages import (EXPERIENCE_RECORD, SNAPSHOT_MAX_VEHICLES, SNAPSHOT_VEHICLE, STATE_DIM, Clock, EdgeMetrics, EdgeModel,
@@ -208,17 +208,23 @@ class VehicleInteractor:
         return decision
 
     # ------------------------------------------------------------------ the loop
-    def run(self) -> None:
+    def declare(self) -> list[Handle]:
+        """Everything the vehicle interactor declares on its bus, its liveliness token last (undeclare in reverse)."""
         s, x = self.bus, self.intersection
-        subs = [
+        # not reliable, unlike every other put: a picture for a viewer is better lost than slowing the world down
+        self.snapshot_publisher = s.publisher(keys.snapshot(x), reliable=False)
+        return [
+            self.snapshot_publisher,
             s.subscribe(keys.edge_model(x), lambda m: self.on_model(m.payload)),
             s.subscribe(keys.edge_threshold(x), lambda m: self.on_threshold(m.payload)),
             s.subscribe(keys.cloud_model(), lambda m: self.on_global(m.payload)),
             s.watch(keys.alive(keys.ROLE_ET, x), self.on_trainer_alive),
+            s.declare_token(keys.alive(keys.ROLE_VI, x)),
         ]
-        token = s.declare_token(keys.alive(keys.ROLE_VI, x))
-        # not reliable, unlike every other put: a picture for a viewer is better lost than slowing the world down
-        self.snapshot_publisher = s.publisher(keys.snapshot(x), reliable=False)
+
+    def run(self) -> None:
+        s, x = self.bus, self.intersection
+        handles = self.declare()
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
             payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
             if payload is not None:
@@ -235,10 +241,8 @@ class VehicleInteractor:
                 self.run_episode(episode)
                 episode += 1
         finally:
-            token.undeclare()
-            self.snapshot_publisher.undeclare()
-            for sub in subs:
-                sub.undeclare()
+            for h in reversed(handles):
+                h.undeclare()
 
     def run_episode(self, episode: int) -> None:
         vc, dt = self.cfg.vehicle, self.cfg.world.dt
