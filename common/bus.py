@@ -64,7 +64,13 @@ Answer = Callable[[dict[str, str]], "bytes | None"]  # the get's parameters (``?
 
 
 class Bus(Protocol):
-    """The port. Callbacks may run on any thread; they must not raise (the adapters log and drop what they raise)."""
+    """The port. Callbacks may run on any thread; they must not raise (the adapters log and drop what they raise).
+
+    ``may_answer_later`` says whether a get that found no answer may find one when asked again (another
+    process or thread may declare its queryable meanwhile): :func:`get_latest` retries only then.
+    """
+
+    may_answer_later: bool
 
     def put(self, key: str, payload: bytes, *, reliable: bool = True) -> None: ...
 
@@ -83,13 +89,13 @@ class Bus(Protocol):
 
 def get_latest(bus: Bus, key: str, *, timeout_s: float = 2.0, retry_s: float = 0.1) -> bytes | None:
     """The first reply to a get on ``key``, retried until ``timeout_s`` (a fresh queryable may not answer
-    yet); None when nothing answered."""
+    yet) where the bus may answer later; None when nothing answered."""
     deadline = time.monotonic() + timeout_s
     while True:
         replies = bus.get(key, max(deadline - time.monotonic(), 0.01))
         if replies:
             return payload_bytes(replies[0].payload)
-        if time.monotonic() + retry_s >= deadline:
+        if not bus.may_answer_later or time.monotonic() + retry_s >= deadline:
             return None
         log.debug("get %s: no reply yet, retrying", key)
         time.sleep(retry_s)
@@ -107,6 +113,8 @@ def _guarded(callback: Callable, what: str) -> Callable:
 # ---------------------------------------------------------------------------------------------- Zenoh
 class ZenohBus:
     """The port over an open ``zenoh.Session`` (the session's owner closes it)."""
+
+    may_answer_later = True
 
     def __init__(self, session):
         import zenoh
@@ -372,6 +380,11 @@ class InMemoryBus:
     network: InMemoryNetwork
     name: str
     puts: dict[str, int] = field(default_factory=dict)  # per key: how many puts this participant made
+
+    @property
+    def may_answer_later(self) -> bool:
+        """On a queueing network nothing happens between a test's steps: a get unanswered now stays so."""
+        return self.network.deliver_now
 
     def put(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
         self.puts[key] = self.puts.get(key, 0) + 1

@@ -42,12 +42,13 @@ from common import keys, metrics
 from common.bus import Bus, Handle, Message, get_latest, payload_bytes
 from common.codec import CodecError, RejectCounter, decode_experiences, encode, weights_to_wire
 from common.config import STRATEGY_NAMES, DUCFConfig
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, STATE_DIM, Clock, EdgeModel,
+from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, EXPERIENCE_WIRE_VERSIONS, Clock, EdgeModel,
                              ExperienceBatch, GlobalModel, LocalUpdate, RoundStart, Threshold)
 from common.model_file import load_checked
 from common.policy import expected_shapes
 from common.runtime import StopFlag, event
 from common.signing import Signer
+from common.state_layout import record_columns
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
 from common.wire_limits import limits_from_config
@@ -241,18 +242,22 @@ class EdgeTrainer:
             s.declare_token(keys.alive(keys.ROLE_ET, x)),
         ]
 
-    def run(self) -> None:
-        s, x = self.bus, self.intersection
-        handles = self.declare()
-        event(log, "trainer_started", intersection=x, density=self.density, stored=len(self.store),
+    def start(self) -> None:
+        """Once declared: find the aggregator's run and its newest global model (a restart picks them up),
+        then announce our model and Th."""
+        event(log, "trainer_started", intersection=self.intersection, density=self.density, stored=len(self.store),
               train_steps=self.learner.steps_taken, last_round=self.rounds.last_round)
         self.look_up_run(timeout_s=2.0)
-        payload = get_latest(s, keys.cloud_model(), timeout_s=1.0)  # a restart picks up the newest global model
+        payload = get_latest(self.bus, keys.cloud_model(), timeout_s=1.0)
         if payload is not None:
             self.on_global(payload)
             self.maybe_adopt_global()
         self.publish_model()
         self.publish_threshold()
+
+    def run(self) -> None:
+        handles = self.declare()
+        self.start()
         try:
             idle = 0
             while not self.stop:
@@ -277,7 +282,9 @@ class EdgeTrainer:
             self.store.close()
 
     def drain_inbox(self) -> None:
-        """Check every queued record's values at once (vectorized), refuse the bad ones, store the rest in one transaction."""
+        """Check every queued record's values at once (vectorized), refuse the bad ones, store the rest in one transaction.
+
+        This is the one bounds check of a received row: the store takes the rows that pass it as they are."""
         with self._inbox_lock:
             vehicles, blobs = self.inbox_vehicles, self.inbox_blobs
             self.inbox_vehicles, self.inbox_blobs = [], []
@@ -290,10 +297,9 @@ class EdgeTrainer:
         ok = problems < 0
         if not ok.any():
             return
-        good = records[ok]
-        values = good["values"]
-        self.store.add(values[:, :STATE_DIM], values[:, STATE_DIM], good["sim_time"],
-                       [v for v, keep in zip(vehicles, ok) if keep], values[:, STATE_DIM + 1])
+        good = record_columns(records[ok])
+        self.store.add(good.states, good.rule_actions, good.sim_times, [v for v, keep in zip(vehicles, ok) if keep],
+                       good.losses)
         self.received += int(ok.sum())
 
     def look_up_run(self, timeout_s: float = 1.0) -> None:

@@ -222,16 +222,20 @@ class VehicleInteractor:
             s.declare_token(keys.alive(keys.ROLE_VI, x)),
         ]
 
-    def run(self) -> None:
-        s, x = self.bus, self.intersection
-        handles = self.declare()
+    def start(self) -> None:
+        """Once declared: take the newest model and Th if a trainer is up, or the cloud's newest global model."""
+        x = self.intersection
         for key, handle in ((keys.edge_model(x), self.on_model), (keys.edge_threshold(x), self.on_threshold)):
-            payload = get_latest(s, key, timeout_s=2.0)  # the newest model and Th, if a trainer is up
+            payload = get_latest(self.bus, key, timeout_s=2.0)
             if payload is not None:
                 handle(payload)
         self.look_up_global()
         event(log, "vehicle_started", intersection=x, density=self.density, model_version=self.model_version,
               global_version=self.global_version, model_source=self.model_source, learn=self.cfg.vehicle.learn, run_id=self.run_id)
+
+    def run(self) -> None:
+        handles = self.declare()
+        self.start()
         vc = self.cfg.vehicle
         try:
             if not self.wait_for_trainer():
