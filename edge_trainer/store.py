@@ -11,9 +11,12 @@ oldest record, so the same contents and the same generator give the same sample 
 restart. One lock guards the connection and the mirror: a Zenoh callback thread may add while the
 training loop samples. One process owns a file (the mirror assumes nobody else writes it).
 
-Given :class:`common.validation.Bounds`, the store is a second trust boundary: :meth:`add` refuses any
-row that fails :func:`~common.validation.experience_row_problems`, and opening a file moves every row
-that fails it (a file written by an older build, edited by hand, or damaged) into a ``quarantine``
+The bounds of a row (:func:`common.validation.experience_row_problems`) are checked once per source.
+Rows that arrive are checked at receipt, where a refusal is counted per reason (the trainer's
+``drain_inbox``), so :meth:`add` holds them only to shape, dtype and finiteness: guards against a
+caller's mistake, not against a peer. Rows read back from the file are another source, one no receipt
+check has seen since it was written (an older build's, a hand edit, a damaged disk): given
+:class:`common.validation.Bounds`, opening a file moves every row that fails them into a ``quarantine``
 table, counted in :attr:`quarantined`, so a restarted trainer never trains on it.
 """
 
@@ -30,12 +33,10 @@ from typing import Any
 import numpy as np
 
 from common.keys import MAX_ID_LEN
-from common.messages import STATE_DIM
+from common.state_layout import STATE_BYTES, STATE_DIM, STATE_DTYPE
 from common.validation import ROW_REASONS, Bounds, experience_row_problems
 
 log = logging.getLogger(__name__)
-_F32 = np.dtype("<f4")
-_STATE_BYTES = STATE_DIM * _F32.itemsize
 #: quarantined rows kept for inspection (the newest); older ones are deleted when the store is opened
 MAX_QUARANTINE = 10_000
 
@@ -117,11 +118,11 @@ class ExperienceStore:
         STATE_DIM float32 values, into ``quarantine`` inside SQLite (the caller's transaction); the copy keeps
         the first MAX_ID_LEN characters of the id."""
         bad = (f"typeof(vehicle) != 'text' OR length(vehicle) NOT BETWEEN 1 AND {MAX_ID_LEN} "
-               f"OR typeof(state) != 'blob' OR length(state) != {_STATE_BYTES}")
+               f"OR typeof(state) != 'blob' OR length(state) != {STATE_BYTES}")
         n = self._db.execute(f"SELECT count(*) FROM experience WHERE {bad}").fetchone()[0]
         if n:
             self._db.execute("INSERT OR REPLACE INTO quarantine (id, vehicle, sim_time, state, action, loss, reason) "
-                             f"SELECT id, substr(CAST(vehicle AS TEXT), 1, {MAX_ID_LEN}), sim_time, substr(state, 1, {_STATE_BYTES}), "
+                             f"SELECT id, substr(CAST(vehicle AS TEXT), 1, {MAX_ID_LEN}), sim_time, substr(state, 1, {STATE_BYTES}), "
                              f"action, loss, 'malformed_row' FROM experience WHERE {bad}")
             self._db.execute(f"DELETE FROM experience WHERE {bad}")
             self.quarantined["malformed_row"] = self.quarantined.get("malformed_row", 0) + n
@@ -137,13 +138,13 @@ class ExperienceStore:
         reasons: dict[int, str] = {}
         usable = []
         for r in rows:
-            ok_types = isinstance(r[3], bytes) and len(r[3]) == _STATE_BYTES and all(
+            ok_types = isinstance(r[3], bytes) and len(r[3]) == STATE_BYTES and all(
                 isinstance(v, (int, float)) for v in (r[2], r[4])) and (r[5] is None or isinstance(r[5], (int, float)))
             if ok_types:
                 usable.append(r)
             else:
                 reasons[r[0]] = "malformed_row"
-        states = np.frombuffer(b"".join(r[3] for r in usable), dtype=_F32).reshape(-1, STATE_DIM)
+        states = np.frombuffer(b"".join(r[3] for r in usable), dtype=STATE_DTYPE).reshape(-1, STATE_DIM)
         column = lambda i: np.array([np.nan if r[i] is None else r[i] for r in usable], dtype=np.float64)  # noqa: E731
         actions = column(4)
         if self.bounds is not None:
@@ -178,10 +179,13 @@ class ExperienceStore:
 
     def add(self, states: np.ndarray, actions: np.ndarray, sim_times: np.ndarray, vehicles: Sequence[str],
             losses: np.ndarray | None = None) -> None:
-        """Store n experiences in one transaction; on any bad input raise ValueError and store nothing.
+        """Store n experiences in one transaction; on input of the wrong shape or type, or not finite, raise
+        ValueError and store nothing.
 
-        ``losses`` are the selection losses (π(s) − a)² the vehicles sent, NaN (or ``losses=None``) where
-        there was none (no model yet); they are kept for analysis, not used for sampling.
+        The values' bounds are not checked again here: the rows a peer sends were held to them at receipt
+        (the module's docstring). ``losses`` are the selection losses (π(s) − a)² the vehicles sent, NaN
+        (or ``losses=None``) where there was none (no model yet); they are kept for analysis, not used for
+        sampling.
         """
         states = np.asarray(states, dtype=np.float32)
         if states.ndim != 2 or states.shape[1] != STATE_DIM:
@@ -190,6 +194,8 @@ class ExperienceStore:
         if not np.isfinite(states).all():
             raise ValueError("states contain NaN or inf")
         actions = _column("actions", actions, n)
+        if (np.abs(actions) > np.finfo(np.float32).max).any():  # finite here, inf in the float32 mirror
+            raise ValueError("actions exceed the float32 range of the mirror")
         sim_times = _column("sim_times", sim_times, n)
         losses = np.full(n, np.nan) if losses is None else np.asarray(losses, dtype=np.float64)
         if losses.shape != (n,):
@@ -199,16 +205,11 @@ class ExperienceStore:
         vehicles = list(vehicles)
         if len(vehicles) != n or not all(isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN for v in vehicles):
             raise ValueError(f"vehicles must be {n} ids of 1 to {MAX_ID_LEN} characters, got {len(vehicles)} items")
-        if self.bounds is not None:
-            problems = experience_row_problems(self.bounds, states, actions, sim_times, losses)
-            if (problems >= 0).any():
-                first = int(np.argmax(problems >= 0))
-                raise ValueError(f"row {first} fails validation: {ROW_REASONS[problems[first]]}")
         if n == 0:
             return
-        blob = np.ascontiguousarray(states, dtype=_F32).tobytes()
+        blob = np.ascontiguousarray(states, dtype=STATE_DTYPE).tobytes()
         loss_values = [None if v != v else v for v in losses.tolist()]  # NaN (no loss) is stored as NULL
-        rows = list(zip(vehicles, sim_times.tolist(), [blob[i:i + _STATE_BYTES] for i in range(0, n * _STATE_BYTES, _STATE_BYTES)],
+        rows = list(zip(vehicles, sim_times.tolist(), [blob[i:i + STATE_BYTES] for i in range(0, n * STATE_BYTES, STATE_BYTES)],
                         actions.tolist(), loss_values))
         with self._lock:
             with self._transaction():

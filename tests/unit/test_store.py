@@ -88,6 +88,7 @@ def test_mirror_grows_then_wraps(tmp_path):
     (dict(states=np.where(np.eye(3, 24) > 0, np.nan, 0).astype(np.float32)), "states contain NaN"),
     (dict(actions=np.array([0.0, np.nan, 1.0])), "actions contain NaN"),
     (dict(actions=np.zeros(2)), r"actions must have shape \(3,\)"),
+    (dict(actions=np.array([0.0, 1e39, 1.0])), "actions exceed the float32 range"),
     (dict(sim_times=np.array([0.0, np.inf, 1.0])), "sim_times contain NaN or inf"),
     (dict(vehicles=["a", "b"]), "vehicles must be 3 ids of 1 to 64 characters"),
     (dict(losses=np.array([0.0, -1.0, 1.0])), "losses must be non-negative"),
@@ -129,7 +130,9 @@ def test_meta_persists_and_rejects_non_json(tmp_path):
         assert again.get_meta("step") == 2 and again.get_meta("info") == {"round": 3, "ids": ["a", "b"]}
 
 
-def test_rows_failing_validation_are_refused_and_quarantined_on_open(tmp_path):
+def test_rows_failing_validation_are_quarantined_on_open(tmp_path):
+    """Rows read back from the file are held to the bounds (rows that arrive are held to them at receipt:
+    test_trust_boundary's test_trainer_refuses_out_of_bounds_rows_at_receipt)."""
     import sqlite3
 
     from common.config import load_config
@@ -143,9 +146,6 @@ def test_rows_failing_validation_are_refused_and_quarantined_on_open(tmp_path):
         good["actions"][:] = 0.5
         good["losses"][:] = np.nan
         store.add(**good)
-        bad = dict(good, actions=np.array([0.5, 1e39, 0.5, 0.5]))
-        with pytest.raises(ValueError, match="rule_action_out_of_range"):
-            store.add(**bad)
         assert len(store) == 4
     db = sqlite3.connect(path)  # what an older build, a hand edit or a damaged disk may leave behind
     db.execute("INSERT INTO experience (vehicle, sim_time, state, action, loss) VALUES ('w', 1.0, ?, 1e39, NULL)",

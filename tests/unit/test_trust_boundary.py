@@ -25,7 +25,8 @@ from common.config import load_config
 from common.messages import EXPERIENCE_RECORD, Clock, EdgeModel, LocalUpdate, RoundStart, Threshold, experience_records
 from common.policy import expected_shapes, initial_arrays
 from common.runtime import StopFlag
-from common.validation import Bounds, experience_row_problems
+from common.state_layout import DEFAULT_FEATURES
+from common.validation import ROW_REASONS, Bounds, experience_row_problems
 from common.wire_limits import limits_from_config
 from edge_trainer.daemon import EdgeTrainer
 from vehicle_interactor.daemon import VehicleInteractor
@@ -82,10 +83,11 @@ def fresh_trainer(tmp_path):
 
 
 def record_bytes(state, action, sim_time, loss, version) -> bytes:
-    """One binary experience record carrying whatever values (float32 casts: 1e39 becomes inf)."""
+    """One binary experience record carrying whatever values (float32 casts: 1e39 becomes inf), of the
+    layout the trainers of config() read, so its values reach the receipt check."""
     with np.errstate(over="ignore", invalid="ignore"):
         rec = experience_records(np.asarray(state, dtype=np.float64), [action], [np.nan if loss is None else loss],
-                                 sim_time, version % 2**32)
+                                 sim_time, version % 2**32, DEFAULT_FEATURES)
     return rec.tobytes()
 
 
@@ -107,6 +109,23 @@ def test_trainer_experience_extremes_never_reach_the_store(tmp_path, values, edi
         n = len(trainer.store)
         problems = experience_row_problems(b, trainer.store.states, trainer.store.actions, np.ones(n), np.full(n, np.nan))
         assert (problems == -1).all()
+
+
+def test_trainer_refuses_out_of_bounds_rows_at_receipt(tmp_path):
+    """The receipt check is the one bounds check of an arriving row (the store checks only form): each
+    row out of bounds is refused and counted for its reason, the rows beside it are stored."""
+    with fresh_trainer(tmp_path) as trainer:
+        state = np.ones(24)
+        far = state.copy()
+        far[0] = 1e6
+        rows = [(state, 0.5, 1.0, None, 0), (state, 10.0, 1.0, None, 0), (far, 0.5, 1.0, None, 0),
+                (state, 0.5, -1.0, None, 0), (state, 0.5, 1.0, -1.0, 0), (state, -0.5, 2.0, 0.25, 0)]
+        feed(trainer.on_experience, keys.experience("A", "v1"), [record_bytes(*r) for r in rows])
+        assert trainer.rejects.total() == 0  # the form passes: the values are checked when the inbox drains
+        trainer.drain_inbox()
+        assert dict(trainer.rejects.counts) == {f"experience:{r}": 1 for r in ROW_REASONS}
+        assert trainer.received == len(trainer.store) == 2
+        np.testing.assert_array_equal(trainer.store.actions, [0.5, -0.5])
 
 
 @SUITE
