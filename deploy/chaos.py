@@ -26,9 +26,9 @@ import typer
 
 from common import keys
 from common.codec import CodecError, decode, encode, weights_to_wire, wire_to_arrays
-from common.messages import (EXPERIENCE_MARKER, EXPERIENCE_RECORD, STATE_DIM, LocalUpdate, RoundStart, WireTensor,
-                             weights_checksum)
+from common.messages import LocalUpdate, RoundStart, WireTensor, weights_checksum
 from common.runtime import ConfigOpt, ConnectOpt, SetOpt, StopFlag, daemon_config, fail, setup_logging
+from common.state_layout import EXPERIENCE_MARKER, EXPERIENCE_RECORD, LOSS_COLUMN, RULE_ACTION_COLUMN, STATE_DIM
 
 log = logging.getLogger("ducf.chaos")
 MAX_TEMPLATES = 64  # newest live payload per key kind, at most this many kinds
@@ -62,7 +62,7 @@ def extreme_copy(payload: bytes, rng: random.Random) -> bytes | None:
             if field == "sim_time":
                 records["sim_time"] = value
             else:
-                column = {"state": slice(0, STATE_DIM), "action": STATE_DIM, "loss": STATE_DIM + 1}[field]
+                column = {"state": slice(0, STATE_DIM), "action": RULE_ACTION_COLUMN, "loss": LOSS_COLUMN}[field]
                 records["values"][:, column] = value
         return records.tobytes()
     try:
