@@ -8,8 +8,9 @@ code (``None``: fine), so refusals can be counted per kind and reason without th
 with what a peer sends. A message that fails is refused, never clipped into use
 (docs/DESIGN-CHOICES.md, "Trust boundary").
 
-Stateful rules (a clock that must not run backwards, rounds of one aggregator run) live with the
-daemon that holds the state; they use the same reason codes and counter.
+Stateful rules (a clock that must not run backwards, rounds of one aggregator run) live where that
+state is held, a tier's protocol core or the trainer's daemon for its clock; they use the same reason
+codes and counter.
 """
 
 from __future__ import annotations
