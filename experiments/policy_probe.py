@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from common.config import load_config
-from common.policy import FEATURE_SCALE, NumpyPolicy
+from common.policy import NumpyPolicy
 from common.runtime import event, setup_logging
+from common.state_layout import FEATURE_SCALE
 from vehicle_interactor import evaluate
 
 log = logging.getLogger("ducf.experiments.policy_probe")

@@ -32,8 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from common.config import DUCFConfig, RewardParams, load_config
-from common.messages import STATE_DIM
-from common.policy import ACTION_SCALE, FEATURE_SCALE
+from common.state_layout import ACTION_SCALE, FEATURE_SCALE, STATE_DIM
 from edge_trainer import make_policy, policy_arrays
 
 log = logging.getLogger("ducf.experiments.rl")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.policy import ACTION_SCALE, FEATURE_SCALE
+from common.state_layout import ACTION_SCALE, FEATURE_SCALE
 
 
 def select_for_upload(losses: np.ndarray | None, threshold: float | None) -> np.ndarray | None:
