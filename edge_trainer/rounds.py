@@ -174,7 +174,8 @@ class RoundProtocol:
         return r > self.last_round or (redo_last and r == self.last_round)
 
     def on_global(self, msg: GlobalModel, arrays: Arrays) -> tuple[Action, ...]:
-        """A round's global model: kept for adoption if it is of our run, in step and newer than ours.
+        """A round's global model: kept for adoption if it is of our run, in step and newer than ours and
+        than the one already kept.
 
         A replay of an older version is refused (versions only grow within a run); the same version is
         accepted silently (the RoundStart after it carried it already)."""
@@ -189,8 +190,8 @@ class RoundProtocol:
         if msg.version < self.global_version:
             return (Refuse("global_model", "older_version", detail),)
         self.in_run = True  # the aggregator's run is ours (after its last round, its model says so)
-        if msg.version > self.global_version:
-            self.pending_global = AdoptGlobal(msg, arrays)
+        if msg.version > max(self.global_version, self.pending_global.msg.version if self.pending_global else -1):
+            self.pending_global = AdoptGlobal(msg, arrays)  # a late older one must not displace a newer one kept
         return ()
 
     def on_aggregator(self, reachable: bool) -> tuple[Action, ...]:

@@ -141,6 +141,19 @@ def test_an_older_global_version_is_refused_and_the_same_one_ignored():
     assert core.take_global() is None and core.global_version == 7  # the pending one is no newer than ours by now
 
 
+def test_the_newest_pending_global_model_is_kept_whatever_order_they_arrive_in():
+    """While a round is in progress global models wait; one that arrives late and older (still newer than
+    ours) must not replace the newest, or the trainer would adopt a model it already saw surpassed."""
+    core = in_run(RUN, 4, global_version=5)
+    core.on_round(round_start(5, global_version=5), ARRAYS)
+    core.start_pending_round()
+    newer, older = global_model(6, version=8), global_model(5, version=7)
+    assert core.on_global(newer, ARRAYS) == () and core.on_global(older, ARRAYS) == ()
+    assert core.pending_global == AdoptGlobal(newer, ARRAYS)
+    core.round_finished(core.round, b"update 5")
+    assert core.take_global() == AdoptGlobal(newer, ARRAYS) and core.global_version == 8
+
+
 def test_a_round_start_sets_the_global_version_its_weights_are():
     core = in_run(RUN, 4, global_version=5)
     core.on_round(round_start(5, global_version=5), ARRAYS)
