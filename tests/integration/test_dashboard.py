@@ -24,7 +24,7 @@ import pytest
 from common.zenoh_session import free_tcp_port
 from tests.integration.harness import FAST, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 ROOT = Path(__file__).resolve().parents[2]
 INTERSECTIONS = "A=300,B=900,C=1500,D=2100"
 

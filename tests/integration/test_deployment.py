@@ -8,7 +8,7 @@ from common.model_file import write_model_file
 from common.zenoh_session import get_latest, open_session
 from tests.integration.harness import log_events, one_intersection, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 def test_a_vehicle_with_no_trainer_drives_the_last_global_model(tmp_path):
     from common import keys

@@ -23,7 +23,7 @@ from deploy.watcher import TrafficWatcher
 from deploy.topology import ByteRelay
 from tests.integration.harness import FAST, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 SITES = {"A": 600.0, "B": 1800.0}
 ROUNDS = 3
 # FAST trains 60 steps a round on 6 simulated seconds of experience; 1 step per simulated second gives

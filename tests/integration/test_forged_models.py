@@ -22,7 +22,7 @@ from common.config import load_config
 from deploy.launcher import run_up
 from tests.integration.harness import FAST
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def test_forged_global_models_do_not_replace_the_runs_result(tmp_path):

@@ -16,7 +16,7 @@ from deploy.launcher import run_up
 from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, refused, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def test_federation_survives_a_hostile_peer(tmp_path):

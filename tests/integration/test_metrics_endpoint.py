@@ -12,7 +12,7 @@ from common.zenoh_session import free_tcp_port
 from deploy.launcher import Processes
 from tests.integration.harness import FAST, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def scrape(port: int) -> dict[str, float] | None:

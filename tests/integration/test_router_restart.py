@@ -5,7 +5,7 @@ import pytest
 from deploy.watcher import TrafficWatcher
 from tests.integration.harness import log_events, one_intersection, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def test_tiers_reconnect_after_the_router_comes_back(tmp_path):

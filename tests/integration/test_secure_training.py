@@ -10,7 +10,7 @@ from deploy.launcher import Processes
 from deploy.secure_profile import to_zenoh_config, trainer_cn, vehicle_cn, write_secure_router_config
 from tests.integration.harness import FAST, log_events, make_certs, tls_sets
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def test_tiers_train_over_mtls(tmp_path):

@@ -14,7 +14,7 @@ import pytest
 from common.zenoh_session import free_tcp_port
 from tests.integration.harness import FAST, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 
 
 def status(endpoint: str, *expect: str) -> subprocess.CompletedProcess:

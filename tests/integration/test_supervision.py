@@ -17,7 +17,7 @@ from deploy.launcher import run_up
 from deploy.watcher import TrafficWatcher
 from tests.integration.harness import FAST, log_events
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240), pytest.mark.slow]  # the full suite's process tests (README, "Run the tests")
 ROUNDS = 4
 TIERS = ("aggregator", "trainer-A", "vehicle-A", "trainer-B", "vehicle-B")
 

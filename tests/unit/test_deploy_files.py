@@ -403,6 +403,7 @@ def test_certificates_are_git_ignored_and_the_script_is_sound():
     subprocess.run(["bash", "-n", str(script)], check=True)
 
 
+@pytest.mark.slow  # a ducf process per service and command (about 25 s): with the full suite
 @pytest.mark.parametrize("compose", [COMPOSE, COMPOSE.parent / "docker-compose.secure.yml"], ids=["plain", "secure"])
 def test_every_compose_command_is_a_valid_ducf_invocation(compose, tmp_path):
     """Each service's command parses and resolves its config (DUCF_DRY_RUN stops before connecting);
