@@ -1,15 +1,16 @@
 """The secure profile: mutual TLS on every link and a default-deny access control list by role.
 
 Each process holds a certificate whose common name (CN) is its role: ``aggregator``,
-``trainer-{x}``, ``vehicle-{x}`` for every intersection ``x``, and ``monitor`` (read-only: metrics
-and liveliness, for ``ducf status`` and dashboards). ``deploy/make_certs.sh`` makes them. The router
+``trainer-{x}``, ``vehicle-{x}`` for every intersection ``x``, and ``monitor`` (read-only, for
+``ducf status`` and ``ducf dashboard``). ``deploy/make_certs.sh`` makes them. The router
 accepts only links whose client certificate its CA signed (``enable_mtls``), and its
 ``access_control`` block lets each CN do only what its role needs on the keys of ``common.keys``:
 
 =============  ===========================================================================
 CN             may
 =============  ===========================================================================
-vehicle-x      put ``ducf/edge/x/vehicle/*/experience``, x's batch, clock and metrics;
+vehicle-x      put ``ducf/edge/x/vehicle/*/experience``, x's batch, clock and metrics, and its
+               snapshot ``ducf/view/x/snapshot``;
                subscribe to / get x's model and threshold, and the cloud's model;
                serve its counters ``ducf/stats/vehicle/x``;
                hold the token ``ducf/alive/vehicle/x``
@@ -19,7 +20,9 @@ trainer-x      put x's model, threshold and ``ducf/cloud/update/x``; serve x's m
 aggregator     the only one to put ``ducf/cloud/round`` and ``ducf/cloud/model`` and to
                serve them (it may also subscribe to them); subscribe to
                ``ducf/cloud/update/*`` and every edge's metrics; hold ``ducf/alive/aggregator/*``
-monitor        subscribe to every edge's metrics; get every tier's counters ``ducf/stats/**``
+monitor        subscribe to every edge's metrics, clock and threshold, every snapshot, and the
+               cloud's round, model and updates (what the dashboard shows; never experience);
+               get every tier's counters ``ducf/stats/**``
 everyone       watch liveliness ``ducf/alive/**`` (who is up is no secret)
 =============  ===========================================================================
 
@@ -105,7 +108,12 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
             serve=(keys.CLOUD_ROUND, keys.cloud_model(), keys.stats(keys.ROLE_CA, "cloud")),
             tokens=(f"{keys.PREFIX}/alive/{keys.ROLE_CA}/*",),  # whatever id it runs under
         ),
-        CN_MONITOR: Grant(subscribe=(keys.edge_metrics_all(),), query=(keys.STATS_ALL,)),
+        # read-only: `ducf status` and `ducf dashboard` (the light feed: snapshots, clocks, thresholds,
+        # metrics, the cloud's round, models and updates; never experience)
+        CN_MONITOR: Grant(subscribe=(keys.edge_metrics_all(), keys.snapshot_all(), f"{keys.PREFIX}/edge/*/clock",
+                                     f"{keys.PREFIX}/edge/*/threshold", keys.CLOUD_ROUND, keys.cloud_model(),
+                                     keys.cloud_update_all()),
+                          query=(keys.STATS_ALL,)),
     }
     for x in xs:
         grants[trainer_cn(x)] = Grant(
@@ -117,7 +125,8 @@ def role_grants(intersections: Iterable[str]) -> dict[str, Grant]:
             tokens=(keys.alive(keys.ROLE_ET, x),),
         )
         grants[vehicle_cn(x)] = Grant(
-            publish=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)),
+            publish=(keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x),
+                     keys.snapshot(x)),
             # the cloud's model too: with no trainer alive a vehicle drives the newest global model
             subscribe=(keys.edge_model(x), keys.edge_threshold(x), keys.cloud_model()),
             query=(keys.edge_model(x), keys.edge_threshold(x), keys.cloud_model()),

@@ -252,3 +252,24 @@ def test_liveliness_tokens_only_under_ones_own_role(router, certs):
         time.sleep(DENIED_S)
         assert events.empty()
         del watcher, forged, own
+
+
+def test_the_monitor_sees_what_the_dashboard_shows_and_no_experience(router, certs):
+    """`ducf dashboard` with the monitor's certificate: a vehicle's snapshot reaches it (the vehicle may
+    put it, and its publisher sees the subscriber, which is what makes it send), so do the cloud's round
+    and a trainer's threshold; a vehicle's experience does not, though its trainer gets it."""
+    with Clients(router, certs) as c:
+        vehicle, trainer, aggregator, monitor = c.open(vehicle_cn("A")), c.open(trainer_cn("A")), c.open("aggregator"), c.open("monitor")
+        views, rounds, thresholds = Inbox(monitor, keys.snapshot_all()), Inbox(monitor, keys.CLOUD_ROUND), Inbox(monitor, "ducf/edge/*/threshold")
+        spied, stored = Inbox(monitor, keys.experience_all("A")), Inbox(trainer, keys.experience_all("A"))
+        put_when_matched(vehicle, keys.snapshot("A"), b"picture")
+        put_when_matched(aggregator, keys.CLOUD_ROUND, b"round 3")
+        put_when_matched(trainer, keys.edge_threshold("A"), b"th")
+        views.wait_for((keys.snapshot("A"), b"picture"))
+        rounds.wait_for((keys.CLOUD_ROUND, b"round 3"))
+        thresholds.wait_for((keys.edge_threshold("A"), b"th"))
+        put_when_matched(vehicle, keys.experience("A", "7"), b"experience-7")
+        stored.wait_for((keys.experience("A", "7"), b"experience-7"))
+        time.sleep(DENIED_S)
+        assert spied.payloads() == []
+        del views, rounds, thresholds, spied, stored

@@ -319,7 +319,8 @@ def test_acl_rights_by_role():
         assert bool(may_publish_cloud) == (cn == "aggregator"), f"{cn} may put {may_publish_cloud}"
     assert puts["monitor"] == set()
     for x in sp.COMPOSE_INTERSECTIONS:
-        assert puts[f"vehicle-{x}"] == {keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x)}
+        assert puts[f"vehicle-{x}"] == {keys.experience_all(x), keys.experience_batch(x), keys.edge_clock(x), keys.edge_metrics(x),
+                                        keys.snapshot(x)}
         assert puts[f"trainer-{x}"] == {keys.edge_model(x), keys.edge_threshold(x), keys.cloud_update(x)}
     for r in acl["rules"]:
         for k in r["key_exprs"]:
