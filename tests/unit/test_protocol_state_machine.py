@@ -34,7 +34,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from hypothesis import event, settings
+from hypothesis import HealthCheck, event, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
@@ -408,5 +408,7 @@ class Federation(RuleBasedStateMachine):
         self.rounds_only_move_forward_each_checkpointed_once()
 
 
-Federation.TestCase.settings = settings(max_examples=EXAMPLES, stateful_step_count=STEPS, deadline=None)
+# each step is real work (signing, SQLite, numpy): generation speed is not what the health checks assume
+Federation.TestCase.settings = settings(max_examples=EXAMPLES, stateful_step_count=STEPS, deadline=None,
+                                        suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 TestProtocol = Federation.TestCase
