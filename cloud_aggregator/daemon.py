@@ -32,7 +32,7 @@ from common.runtime import StopFlag, event
 from common.signing import Signer
 from common.validation import Bounds
 from common.wire_limits import limits_from_config
-from cloud_aggregator import RUN_ID_FILE, RUN_ID_PATTERN
+from cloud_aggregator import RUN_ID_FILE, read_run_id
 from cloud_aggregator.checkpoint import load_latest_checkpoint, save_checkpoint
 from cloud_aggregator.rounds import Action, AggregatorCore, Event, Put, QuorumError, RoundAggregated, SaveCheckpoint
 
@@ -47,13 +47,11 @@ def load_or_create_run_id(directory: str | Path) -> str:
     """The run id kept in ``directory/run_id``; a new random one (written atomically) when there is none
     or it is unreadable, so a restart before the first checkpoint still continues the same run."""
     path = Path(directory) / RUN_ID_FILE
-    try:
-        text = path.read_text().strip()
-        if RUN_ID_PATTERN.fullmatch(text):
-            return text
+    run_id = read_run_id(directory)
+    if run_id is not None:
+        return run_id
+    if path.exists():
         log.warning("run id file %s is unusable; starting a new run", path)
-    except OSError:
-        pass
     run_id = secrets.token_hex(8)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".run_id.{os.getpid()}.tmp")

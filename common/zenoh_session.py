@@ -134,15 +134,7 @@ def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
 
 
 def get_latest(session: zenoh.Session, key: str, *, timeout_s: float = 2.0, retry_s: float = 0.1) -> bytes | None:
-    """The first reply payload of a get on ``key``, retried until ``timeout_s`` (a fresh queryable may not
-    answer yet); None when nothing answered."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        for reply in session.get(key, timeout=max(deadline - time.monotonic(), 0.01)):
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
-            log.warning("get %s: error reply %r", key, reply.err.payload.to_bytes()[:200])
-        if time.monotonic() + retry_s >= deadline:
-            return None
-        log.debug("get %s: no reply yet, retrying", key)
-        time.sleep(retry_s)
+    """:func:`common.bus.get_latest` on a bare session (tools and tests that hold no bus)."""
+    from common.bus import ZenohBus, get_latest as on_bus
+
+    return on_bus(ZenohBus(session), key, timeout_s=timeout_s, retry_s=retry_s)

@@ -52,7 +52,7 @@ from common.state_layout import record_columns
 from common.validation import (ROW_REASONS, Bounds, clock_problem, decode_model, experience_record_problems,
                                global_model_problem, round_start_problem)
 from common.wire_limits import limits_from_config
-from edge_trainer.rounds import Action, CloudChanged, Refuse, Resend, RoundProtocol, RunJoined, RunPosition
+from edge_trainer.rounds import Action, CloudChanged, Refuse, Resend, RoundProtocol, RunJoined, RunPosition, is_count
 from edge_trainer.store import ExperienceStore
 from edge_trainer.trainer import ImitationTrainer, eq13_threshold
 
@@ -78,14 +78,13 @@ class EdgeTrainer:
         self.store = ExperienceStore(Path(cfg.store.path) / f"{self.intersection}.sqlite", cfg.store.max_records, self.bounds)
         self.learner = ImitationTrainer(cfg.learning, seed=cfg.learning.seed)
         meta = self.store.get_meta
-        count_ok = lambda v: type(v) is int and 0 <= v <= 2**40  # noqa: E731
-        self.learner.steps_taken = meta("train_steps", 0, count_ok)
+        self.learner.steps_taken = meta("train_steps", 0, is_count)
         if cfg.learning.init_model_file and self.learner.steps_taken == 0:  # a fresh trainer: start from the file
             self.start_from_file(cfg.learning.init_model_file)
         sim_time_ok = lambda v: type(v) in (int, float) and 0 <= v <= self.bounds.max_sim_time  # noqa: E731
         # the simulated time our steps stand for (what Threshold announces); older stores call it covered_sim_time
         self.trained_sim_time = float(meta("trained_sim_time", meta("covered_sim_time", 0.0, sim_time_ok), sim_time_ok))
-        self.version = meta("model_version", 0, count_ok)
+        self.version = meta("model_version", 0, is_count)
         self.rounds = RoundProtocol(cfg.limits.max_round_step, RunPosition.read(meta), RUN_LOOKUP_EVERY_S)
         self.rng = np.random.default_rng(cfg.learning.seed + 7919 * int(self.store.total_added))
         self.rejects = RejectCounter(log, limits_from_config(cfg))

@@ -28,6 +28,11 @@ RUN_ID_LEN = 16
 MAX_COUNT = 2**40
 
 
+def is_count(value: Any) -> bool:
+    """A counter read back from the store's meta: an int in [0, MAX_COUNT] (a bool or a float is not one)."""
+    return type(value) is int and 0 <= value <= MAX_COUNT
+
+
 # ------------------------------------------------------------------ decisions
 @dataclass(frozen=True, slots=True)
 class Refuse:
@@ -96,10 +101,9 @@ class RunPosition:
     def read(cls, get_meta: Callable[[str, Any, Callable[[Any], bool]], Any]) -> RunPosition:
         """From ``ExperienceStore.get_meta`` (a value that fails its check is quarantined there and the
         default used); the keys are the ones the daemon always wrote, so an existing store resumes."""
-        count_ok = lambda v: type(v) is int and 0 <= v <= MAX_COUNT  # noqa: E731
         return cls(run_id=get_meta("run_id", None, lambda v: v is None or (isinstance(v, str) and len(v) == RUN_ID_LEN)),
                    last_round=get_meta("last_round", -1, lambda v: type(v) is int and -1 <= v <= MAX_COUNT),
-                   global_version=get_meta("global_version", 0, count_ok))
+                   global_version=get_meta("global_version", 0, is_count))
 
     def meta(self) -> dict[str, Any]:
         """The meta entries :meth:`read` reads back."""
