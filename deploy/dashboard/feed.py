@@ -76,6 +76,10 @@ class Feed:
         self.version = 0  # bumped on every change the page should see
         self._handles: list = []
         self.bus: Bus | None = None
+        # what each kind of message does to the page's state (the router classifies the key, deploy/watcher.py)
+        self._handlers = {"snapshot": self._snapshot, "clock": self._clock, "threshold": self._threshold,
+                          "metrics": self._metrics, "round": self._round, "update": self._update}
+        self._global_key = keys.cloud_model()
 
     # ------------------------------------------------------------------ wiring
     def attach(self, bus: Bus) -> None:
@@ -128,10 +132,7 @@ class Feed:
             return  # counted only
         if kind in ("clock", "threshold") and not self._due(kind, x):
             return  # counted; a page needs a few of these a second, an interactor sends hundreds
-        handler = {"snapshot": self._snapshot, "clock": self._clock, "threshold": self._threshold, "metrics": self._metrics,
-                   "round": self._round, "update": self._update}.get(kind)
-        if key == keys.cloud_model():
-            handler = self._global
+        handler = self._global if key == self._global_key else self._handlers.get(kind)
         if handler is not None:
             handler(sample.payload, x)
 
@@ -183,39 +184,39 @@ class Feed:
                 "collided_total": msg.collided_total, "received": time.time(),
                 "vehicles": [[int(r["vehicle_id"]), int(r["lane"]), SNAPSHOT_DRIVERS[r["driver"]], bool(r["collided"]),
                               round(float(r["position"]), 2), round(float(r["velocity"]), 2)] for r in rows]}
-        with self.lock:
-            slot = self._slot(x, "snapshot")
-            if slot is not None:
-                slot["snapshot"] = view
+        if self._keep(x, "snapshot", lambda slot: slot.update(snapshot=view)):
+            with self.lock:
                 self.snapshots += 1
+
+    def _keep(self, x: str, kind: str, change, *, seen: bool = True) -> bool:
+        """Apply ``change`` to intersection ``x``'s record under the lock (False: no room for ``x``); with
+        ``seen``, the page is told the state changed."""
+        with self.lock:
+            slot = self._slot(x, kind)
+            if slot is None:
+                return False
+            change(slot)
+            if seen:
                 self.version += 1
+            return True
 
     def _clock(self, payload, x: str) -> None:
         msg = self._decode(payload, Clock, "clock", x, clock_problem)
         if msg is not None:
-            with self.lock:
-                slot = self._slot(x, "clock")
-                if slot is not None:
-                    slot["clock"] = {"sim_time": msg.sim_time, "generated": msg.generated, "uploaded": msg.uploaded}
-                    self.version += 1
+            self._keep(x, "clock", lambda slot: slot.update(clock={"sim_time": msg.sim_time, "generated": msg.generated,
+                                                                   "uploaded": msg.uploaded}))
 
     def _threshold(self, payload, x: str) -> None:
         msg = self._decode(payload, Threshold, "threshold", x, threshold_problem)
-        if msg is not None:
-            with self.lock:
-                slot = self._slot(x, "threshold")
-                if slot is not None:
-                    slot["threshold"], slot["model_version"] = msg.threshold, msg.model_version
+        if msg is not None:  # shown with the next change: a threshold alone does not push the page
+            self._keep(x, "threshold", lambda slot: slot.update(threshold=msg.threshold, model_version=msg.model_version), seen=False)
 
     def _metrics(self, payload, x: str) -> None:
         msg = self._decode(payload, EdgeMetrics, "metrics", x, edge_metrics_problem)
         if msg is not None:
-            with self.lock:
-                slot = self._slot(x, "metrics")
-                if slot is not None:
-                    slot["episodes"].append({"episode": msg.episode, "vehicles": msg.vehicles, "collided": msg.collided,
-                                             "mean_velocity": round(msg.mean_velocity, 3), "global_version": msg.global_version})
-                    self.version += 1
+            self._keep(x, "metrics", lambda slot: slot["episodes"].append({
+                "episode": msg.episode, "vehicles": msg.vehicles, "collided": msg.collided,
+                "mean_velocity": round(msg.mean_velocity, 3), "global_version": msg.global_version}))
 
     def _round_record(self, r: int) -> dict:
         """The record of round `r` (under the lock), keeping the newest `max_rounds`."""
