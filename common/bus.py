@@ -224,7 +224,6 @@ class InMemoryNetwork:
             raise ValueError(f"deliver must be 'now' or 'queue', not {deliver!r}")
         self.deliver_now = deliver == "now"
         self.pending: list[Envelope] = []
-        self.delivered = 0
         self.bytes_put: dict[str, int] = {}  # per sender: what a node put on the bus (its traffic)
         self._subs: list[_Entry] = []
         self._queryables: list[_Entry] = []
@@ -241,26 +240,26 @@ class InMemoryNetwork:
     def put(self, sender: str, key: str, payload: bytes) -> None:
         if "*" in key:
             raise ValueError(f"put on a key expression with a wildcard: {key!r}")
+        envelope = Envelope(sender, key, bytes(payload))
         with self._lock:
             self.bytes_put[sender] = self.bytes_put.get(sender, 0) + len(payload)
             if not self.deliver_now:
-                self.pending.append(Envelope(sender, key, bytes(payload)))
+                self.pending.append(envelope)
                 return
-        self.deliver(Envelope(sender, key, bytes(payload)))
+        self.deliver(envelope)
 
     def deliver(self, envelope: Envelope) -> int:
         """Hand one put to every live matching subscriber; how many got it."""
         with self._lock:
             subs = [s for s in self._subs if s.alive and key_matches(s.expr, envelope.key)]
-            self.delivered += 1
         for s in subs:
             s.callback(Message(envelope.key, envelope.payload))
         return len(subs)
 
-    def deliver_pending(self, limit: int | None = None) -> int:
-        """Deliver queued puts in order (all, or the first ``limit``), including those their delivery puts."""
+    def deliver_pending(self) -> int:
+        """Deliver queued puts in order until none is left, those their delivery puts included; how many."""
         n = 0
-        while self.pending and (limit is None or n < limit):
+        while self.pending:
             with self._lock:
                 envelope = self.pending.pop(0)
             self.deliver(envelope)
