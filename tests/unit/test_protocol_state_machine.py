@@ -86,15 +86,20 @@ def kind_of(key: str) -> str | None:
 
 
 class RecordingNetwork(InMemoryNetwork):
-    """A queueing network that keeps every put a tier made (forgeries are added to ``pending`` directly)."""
+    """A queueing network that keeps every put a tier made (forgeries are added to ``pending`` directly),
+    the updates and edge models among them also decoded, once."""
 
     def __init__(self):
         super().__init__(deliver="queue")
         self.sent: list[Envelope] = []
+        self.decoded: dict[str, list] = {"local_update": [], "edge_model": []}
 
     def put(self, sender: str, key: str, payload: bytes) -> None:
         super().put(sender, key, payload)
         self.sent.append(self.pending[-1])
+        kind = kind_of(key)
+        if kind in self.decoded:
+            self.decoded[kind].append(decode(payload, MESSAGE_OF[kind]))
 
 
 def lineage_position(vehicle: VehicleInteractor) -> tuple[int, int]:
@@ -232,7 +237,7 @@ class Federation(RuleBasedStateMachine):
         round's replayed, the other site's re-keyed, a round number changed under the old signature, the
         signature stripped, another run's."""
         open_round = self.aggregator.core.open_round
-        updates = [decode(e.payload, LocalUpdate) for e in self.network.sent if kind_of(e.key) == "local_update"]
+        updates = self.network.decoded["local_update"]
         if open_round is None or not updates:
             return
         mine = [u for u in updates if u.intersection == x]
@@ -256,7 +261,7 @@ class Federation(RuleBasedStateMachine):
     @rule(x=st.sampled_from(sorted(SITES)), how=st.sampled_from(["other_site", "version_changed", "unsigned"]))
     def attack_the_road(self, x, how):
         """An edge model for ``x``'s vehicles that ``x``'s trainer did not publish, delivered at once."""
-        models = [decode(e.payload, EdgeModel) for e in self.network.sent if kind_of(e.key) == "edge_model"]
+        models = self.network.decoded["edge_model"]
         mine = [m for m in models if m.intersection == x]
         theirs = [m for m in models if m.intersection != x]
         if how == "other_site" and theirs:
@@ -341,8 +346,7 @@ class Federation(RuleBasedStateMachine):
     # ------------------------------------------------------------------ bookkeeping and invariants
     def honest_updates(self, r: int, x: str) -> list[dict]:
         """The weights of every update trainer ``x`` itself sent for round ``r``."""
-        updates = (decode(e.payload, LocalUpdate) for e in self.network.sent if e.key == keys.cloud_update(x))
-        return [wire_to_arrays(u.weights) for u in updates if u.round == r]
+        return [wire_to_arrays(u.weights) for u in self.network.decoded["local_update"] if u.intersection == x and u.round == r]
 
     @invariant()
     def rounds_only_move_forward_each_checkpointed_once(self):
